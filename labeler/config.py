@@ -1,0 +1,199 @@
+"""The labeler's configuration: the paper's defaults under the authors' parameter names.
+
+A params file (YAML or JSON, a flat mapping) overrides any subset of the fields.  An unknown
+key, a wrong type or an out-of-range value is rejected with an error that names the key.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+
+class ConfigError(ValueError):
+    """A configuration value is unknown, of the wrong type, or out of range."""
+
+
+def _vec3(x, y, z):
+    return field(default_factory=lambda: (float(x), float(y), float(z)))
+
+
+@dataclass(frozen=True)
+class LabelerConfig:
+    # --- 1. trajectory -------------------------------------------------------------------
+    trajectory_length: float = 100.0  # m of driven path kept from the frame's pose on
+    # --- 2. field of view ------------------------------------------------------------------
+    lidar_fov: float = 90.0  # degrees, |atan2(y, x)| < lidar_fov / 2 kept
+    # --- 3. centre point per ring ----------------------------------------------------------
+    height_filter_threshold: float = 1.0  # m, max climb between consecutive centres
+    distance_filter_threshold: float = 1.0  # m, min outward step between consecutive centres
+    max_pcd2gnss_distance: float = 1.0  # m, max planar distance ring point <-> pose
+    # --- 4. wheel points ---------------------------------------------------------------------
+    track_width: float = 2.0  # m, wheel targets at +/- track_width / 2 from the centre
+    max_center2wheel_distance: float = 2.0  # m, planar
+    # --- 5. occlusion ------------------------------------------------------------------------
+    occlusion_filter_pixel_threshold: float = 10.0  # px
+    occlusion_policy: str = "stop"  # "stop" (released code) or "discard" (paper text)
+    # --- 7. height label ---------------------------------------------------------------------
+    height_label_std: float = 0.1  # sigma_H, m
+    max_radial_dist: float = 5.0  # m
+    # --- 8. gradient label -------------------------------------------------------------------
+    gradient_label_std: float = 0.02  # sigma_G, m
+    gradient_threshold: bool = True  # False: eps forced to 0 (ablation "no thresholding")
+    # --- 11. camera label --------------------------------------------------------------------
+    min_refrence_feats: int = 200  # (sic, the authors' spelling) trajectory patches needed
+    camera_label_std: float = 0.6  # sigma_C
+    features: str = "efficientnet-lite0"  # backbone registry name
+    features_checkpoint: str | None = None  # local weights file (dinov2: required)
+    features_device: str = "auto"  # auto | cpu | cuda | cuda:N
+    features_batch_size: int = 4
+    # --- 13. dense CRF -----------------------------------------------------------------------
+    crf: bool = True
+    crf_iterations: int = 10
+    crf_gaussian_sxy: float = 5.0
+    crf_gaussian_compat: float = 3.0
+    crf_bilateral_sxy: float = 25.0
+    crf_bilateral_srgb: float = 3.0
+    crf_bilateral_compat: float = 4.0
+    # --- vehicle origin points (lidar frame, m) and image crop -------------------------------
+    center_scan_loc: tuple[float, float, float] = _vec3(2.0, 0.0, -2.1)
+    l_wheel_scan_loc: tuple[float, float, float] = _vec3(2.0, 1.0, -2.1)
+    r_wheel_scan_loc: tuple[float, float, float] = _vec3(2.0, -1.0, -2.1)
+    crop_start: int = 0  # first image row kept at load
+    crop_end: int | None = None  # one past the last row kept (None: to the bottom)
+
+    def __post_init__(self):
+        _validate(self)
+
+    # -----------------------------------------------------------------------------------
+    def replace(self, **overrides) -> "LabelerConfig":
+        return from_mapping(overrides, base=self)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        for k, v in d.items():
+            if isinstance(v, tuple):
+                d[k] = list(v)
+        return d
+
+
+_POSITIVE = {
+    "trajectory_length", "lidar_fov", "max_pcd2gnss_distance", "track_width",
+    "max_center2wheel_distance", "height_label_std", "max_radial_dist",
+    "gradient_label_std", "camera_label_std", "crf_gaussian_sxy", "crf_bilateral_sxy",
+    "crf_bilateral_srgb", "features_batch_size",
+}
+_NON_NEGATIVE = {
+    "height_filter_threshold", "distance_filter_threshold", "occlusion_filter_pixel_threshold",
+    "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",
+    "crop_start",
+}
+_CHOICES = {"occlusion_policy": ("stop", "discard")}
+
+
+def _validate(cfg: LabelerConfig) -> None:
+    for f in fields(cfg):
+        v = getattr(cfg, f.name)
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ConfigError(f"{f.name}: must be finite, got {v}")
+        if f.name in _POSITIVE and not v > 0:
+            raise ConfigError(f"{f.name}: must be > 0, got {v}")
+        if f.name in _NON_NEGATIVE and v < 0:
+            raise ConfigError(f"{f.name}: must be >= 0, got {v}")
+        if f.name in _CHOICES and v not in _CHOICES[f.name]:
+            raise ConfigError(f"{f.name}: must be one of {_CHOICES[f.name]}, got {v!r}")
+    if cfg.lidar_fov > 360:
+        raise ConfigError(f"lidar_fov: must be <= 360 degrees, got {cfg.lidar_fov}")
+    if cfg.crop_end is not None and cfg.crop_end <= cfg.crop_start:
+        raise ConfigError(
+            f"crop_end: must be greater than crop_start ({cfg.crop_start}), got {cfg.crop_end}"
+        )
+
+
+def _coerce(name: str, annotation: str, value: Any) -> Any:
+    """Check a params-file value against the field's declared type; return the typed value."""
+    ann = annotation.replace(" ", "")
+    if ann.startswith("tuple[float"):
+        if (
+            not isinstance(value, (list, tuple))
+            or len(value) != 3
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value)
+        ):
+            raise ConfigError(f"{name}: expected a list of 3 numbers, got {value!r}")
+        return tuple(float(x) for x in value)
+    optional = ann.endswith("|None")
+    base = ann[: -len("|None")] if optional else ann
+    if value is None:
+        if optional:
+            return None
+        raise ConfigError(f"{name}: may not be null")
+    if base == "bool":
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name}: expected true/false, got {value!r}")
+        return value
+    if base == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise ConfigError(f"{name}: expected an integer, got {value!r}")
+        return value
+    if base == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{name}: expected a number, got {value!r}")
+        return float(value)
+    if base == "str":
+        if not isinstance(value, str):
+            raise ConfigError(f"{name}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{name}: unsupported type {annotation}")  # pragma: no cover
+
+
+def from_mapping(params: Mapping[str, Any], base: LabelerConfig | None = None) -> LabelerConfig:
+    """Override ``base`` (default: the paper's values) with a flat mapping of params."""
+    if not isinstance(params, Mapping):
+        raise ConfigError(f"params: expected a mapping of names to values, got {type(params).__name__}")
+    base = base or LabelerConfig()
+    known = {f.name: f for f in fields(LabelerConfig)}
+    updates = {}
+    for key, value in params.items():
+        if key not in known:
+            raise ConfigError(f"{key}: unknown parameter (known: {', '.join(sorted(known))})")
+        updates[key] = _coerce(key, str(known[key].type), value)
+    return dataclasses.replace(base, **updates)
+
+
+def read_params(path: str | Path) -> dict[str, Any]:
+    """Read a YAML or JSON params file (authors' parameter names) and validate it.
+
+    Returns the mapping as written (only the keys the file sets), so it can be layered over
+    a sequence's own params; every key and value has been checked.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError(f"params file {path}: cannot read ({e.strerror})") from None
+    try:
+        if path.suffix.lower() == ".json":
+            data = json.loads(text)
+        else:
+            import yaml
+
+            data = yaml.safe_load(text)
+    except Exception as e:  # yaml.YAMLError / json.JSONDecodeError
+        raise ConfigError(f"params file {path}: not valid {path.suffix or 'YAML'}: {e}") from None
+    if data is None:
+        data = {}
+    try:
+        from_mapping(data)
+    except ConfigError as e:
+        raise ConfigError(f"params file {path}: {e}") from None
+    return dict(data)
+
+
+def load_params(path: str | Path, base: LabelerConfig | None = None) -> LabelerConfig:
+    """The config of a params file laid over ``base`` (default: the paper's values)."""
+    return from_mapping(read_params(path), base=base)

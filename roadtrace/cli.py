@@ -1,0 +1,63 @@
+"""The ``roadtrace`` command line.
+
+Each subcommand lives in the package that owns it and is imported only when that subcommand
+runs (architecture invariant 2: ``roadtrace serve segment`` must never import torch).  A
+subcommand module provides ``add_arguments(parser)`` and ``run(args) -> int``.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help).  Order is the order of ``roadtrace --help``.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "synth": ("labeler.sim.cli", "write a synthetic winter sequence with ground truth"),
+    "info": ("labeler.layouts.cli", "load a sequence (native, winter or KITTI) and report on it"),
+    "autolabel": ("labeler.runner_cli", "autolabel a sequence: labels, soft labels, overlays"),
+    "evaluate": ("labeler.metrics_cli", "score predicted masks against ground truth"),
+    "ablation": ("labeler.ablation", "the paper's Table 1 on a sequence"),
+    "train": ("predictor.train_cli", "train a road segmenter on autolabels"),
+    "predict": ("predictor.predict_cli", "predict road masks with a checkpoint or ONNX file"),
+    "export-onnx": ("export.cli", "export a trained checkpoint to a verified ONNX file"),
+    "serve": ("service.cli", "run a gRPC service (segment | autolabel)"),
+    "client": ("service.client_cli", "call a running service (segment | autolabel)"),
+    "demo": ("roadtrace.demo", "the main job end to end on generated data"),
+}
+
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="roadtrace",
+        description="Label roads from lidar + camera + GNSS recordings, train and serve a segmenter.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_, description=help_)
+        if name == only:
+            importlib.import_module(module).add_arguments(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # Find the subcommand without importing every module: only its own module is loaded.
+    command = next((a for a in argv if not a.startswith("-")), None)
+    if command not in COMMANDS:
+        command = None
+    parser = build_parser(only=command)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    module = importlib.import_module(COMMANDS[args.command][0])
+    try:
+        return int(module.run(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
