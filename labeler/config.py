@@ -50,6 +50,7 @@ class LabelerConfig:
     features_checkpoint: str | None = None  # local weights file (dinov2: required)
     features_device: str = "auto"  # auto | cpu | cuda | cuda:N
     features_batch_size: int = 4
+    camera_scoring: str = "prototype"  # "prototype" (paper) | "kmeans" | "knn"
     # --- 13. dense CRF -----------------------------------------------------------------------
     crf: bool = True
     crf_iterations: int = 10
@@ -58,6 +59,8 @@ class LabelerConfig:
     crf_bilateral_sxy: float = 25.0
     crf_bilateral_srgb: float = 3.0
     crf_bilateral_compat: float = 4.0
+    crf_mode: str = "fast"  # "full": at image resolution; "fast": on a grid reduced by crf_scale
+    crf_scale: float = 0.3  # fast mode: CRF grid / image size (sxy scaled alike)
     # --- vehicle origin points (lidar frame, m) and image crop -------------------------------
     center_scan_loc: tuple[float, float, float] = _vec3(2.0, 0.0, -2.1)
     l_wheel_scan_loc: tuple[float, float, float] = _vec3(2.0, 1.0, -2.1)
@@ -91,7 +94,11 @@ _NON_NEGATIVE = {
     "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",
     "crop_start",
 }
-_CHOICES = {"occlusion_policy": ("stop", "discard")}
+_CHOICES = {
+    "occlusion_policy": ("stop", "discard"),
+    "crf_mode": ("full", "fast"),
+    "camera_scoring": ("prototype", "kmeans", "knn"),
+}
 
 
 def _validate(cfg: LabelerConfig) -> None:
@@ -105,6 +112,8 @@ def _validate(cfg: LabelerConfig) -> None:
             raise ConfigError(f"{f.name}: must be >= 0, got {v}")
         if f.name in _CHOICES and v not in _CHOICES[f.name]:
             raise ConfigError(f"{f.name}: must be one of {_CHOICES[f.name]}, got {v!r}")
+    if not 0 < cfg.crf_scale <= 1:
+        raise ConfigError(f"crf_scale: must be in (0, 1], got {cfg.crf_scale}")
     if cfg.lidar_fov > 360:
         raise ConfigError(f"lidar_fov: must be <= 360 degrees, got {cfg.lidar_fov}")
     if cfg.crop_end is not None and cfg.crop_end <= cfg.crop_start:

@@ -1,0 +1,38 @@
+"""The camera side of the labeler (method step 11).
+
+Backbones behind one registry (``create_backbone``, ``list_backbones``,
+``register_backbone``), the trajectory prototype with its memory across frames
+(``PrototypeMemory``), and the camera label l_cam (``CameraLabeler`` and the pure functions
+of ``labeler.camera.label``).  torch is imported only when a backbone is built.
+"""
+from .label import (
+    CameraLabel,
+    CameraLabeler,
+    camera_label_from_similarity,
+    camera_patch_label,
+    cosine_similarity,
+    normalised_similarity,
+    similarity,
+    upsample_patch_label,
+)
+from .prototype import (
+    SCORINGS,
+    CameraLabelError,
+    PrototypeMemory,
+    build_reference,
+    mean_prototype,
+    min_feats_for_grid,
+    patch_fraction,
+    prototype_update,
+    trajectory_patches,
+)
+from .registry import Backbone, BackboneError, create_backbone, list_backbones, register_backbone
+
+__all__ = [
+    "Backbone", "BackboneError", "create_backbone", "list_backbones", "register_backbone",
+    "CameraLabel", "CameraLabeler", "CameraLabelError", "PrototypeMemory", "SCORINGS",
+    "build_reference", "mean_prototype", "min_feats_for_grid", "patch_fraction",
+    "prototype_update", "trajectory_patches", "camera_label_from_similarity",
+    "camera_patch_label", "cosine_similarity", "normalised_similarity", "similarity",
+    "upsample_patch_label",
+]

@@ -1,0 +1,213 @@
+"""Method step 11, second half: the camera label l_cam.
+
+    C_i      = cos(f_i, f_proto)
+    C_norm_i = C_i / max_j C_j                         (max over the frame's patches)
+    l_cam_i  = exp(-(1 - C_norm_i)^2 / sigma_C^2)       sigma_C = camera_label_std (0.6)
+
+then bilinear upsampling of the patch label to the image (``cv2.resize`` INTER_LINEAR: patch
+centres land on ((c + 0.5) W / w - 0.5, (r + 0.5) H / h - 0.5), borders clamp).
+
+``scoring`` chooses C_i: ``"prototype"`` (the paper: cosine to the mean trajectory feature),
+``"kmeans"`` (max cosine to k spherical k-means prototypes of the trajectory patches) or
+``"knn"`` (mean cosine to the ``knn_k`` most similar trajectory patches).  The normalisation
+and the exponential are the same for all three.
+
+If the frame's maximum similarity is not positive (possible only with a remembered
+reference) C is left unnormalised, so nothing looks like road.  A frame without any
+reference (too few trajectory patches and none before) gets an all-NaN label: unknown.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .prototype import (
+    MIN_FEATS_RULES,
+    SCORINGS,
+    CameraLabelError,
+    PrototypeMemory,
+    min_feats_for_grid,
+    trajectory_patches,
+)
+
+
+def cosine_similarity(features: np.ndarray, reference: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    """features (..., D), reference (K, D) -> (..., K) cosines."""
+    f = np.asarray(features, np.float32)
+    r = np.asarray(reference, np.float32)
+    if r.ndim == 1:
+        r = r[None]
+    if f.shape[-1] != r.shape[-1]:
+        raise CameraLabelError(
+            f"reference: feature dimension {r.shape[-1]} differs from the features' {f.shape[-1]}"
+        )
+    fn = f / np.maximum(np.linalg.norm(f, axis=-1, keepdims=True), eps)
+    rn = r / np.maximum(np.linalg.norm(r, axis=-1, keepdims=True), eps)
+    return fn @ rn.T
+
+
+def similarity(features: np.ndarray, reference: np.ndarray, scoring: str = "prototype",
+               knn_k: int = 10) -> np.ndarray:
+    """C (h, w): each patch's similarity to the road reference, by ``scoring``."""
+    cos = cosine_similarity(features, reference)
+    if scoring == "prototype":
+        return cos[..., 0]
+    if scoring == "kmeans":
+        return cos.max(axis=-1)
+    if scoring == "knn":
+        k = max(1, min(int(knn_k), cos.shape[-1]))
+        top = np.partition(cos, cos.shape[-1] - k, axis=-1)[..., -k:]
+        return top.mean(axis=-1)
+    raise CameraLabelError(f"scoring: must be one of {SCORINGS}, got {scoring!r}")
+
+
+def normalised_similarity(C: np.ndarray) -> np.ndarray:
+    """C_norm = C / max(C) over the frame (left as is when max(C) <= 0)."""
+    C = np.asarray(C, np.float32)
+    cmax = float(np.max(C)) if C.size else 0.0
+    return C / cmax if cmax > 0 else C.copy()
+
+
+def camera_label_from_similarity(C_norm: np.ndarray, sigma_C: float) -> np.ndarray:
+    """l_cam = exp(-(1 - C_norm)^2 / sigma_C^2)."""
+    if not sigma_C > 0:
+        raise CameraLabelError(f"camera_label_std: must be > 0, got {sigma_C}")
+    C_norm = np.asarray(C_norm, np.float32)
+    return np.exp(-np.square(1.0 - C_norm) / np.float32(sigma_C) ** 2).astype(np.float32)
+
+
+def upsample_patch_label(patch_label: np.ndarray, image_shape: tuple[int, int]) -> np.ndarray:
+    """(h, w) -> (H, W) float32, bilinear with patch centres aligned (cv2 INTER_LINEAR)."""
+    p = np.asarray(patch_label, np.float32)
+    H, W = int(image_shape[0]), int(image_shape[1])
+    if p.ndim != 2:
+        raise CameraLabelError(f"patch_label: expected (h, w), got shape {p.shape}")
+    if np.isnan(p).all():
+        return np.full((H, W), np.nan, np.float32)
+    return cv2.resize(p, (W, H), interpolation=cv2.INTER_LINEAR)
+
+
+def camera_patch_label(features: np.ndarray, reference: np.ndarray, sigma_C: float,
+                       scoring: str = "prototype", knn_k: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """(C, l_cam) on the patch grid for features (h, w, D) and a (K, D) reference."""
+    C = similarity(features, reference, scoring, knn_k)
+    return C, camera_label_from_similarity(normalised_similarity(C), sigma_C)
+
+
+@dataclass
+class CameraLabel:
+    """The camera label of one frame and what it was made from."""
+
+    label: np.ndarray  # (H, W) float32 in [0, 1]; all NaN = unknown
+    patch_label: np.ndarray  # (h, w) float32 (NaN = unknown)
+    similarity: np.ndarray  # (h, w) float32 C (NaN = unknown)
+    trajectory_patches: np.ndarray  # (h, w) bool
+    source: str  # "current" | "memory" | "none"
+    n_trajectory_patches: int
+    min_feats: int  # the threshold used on this grid
+
+    @property
+    def known(self) -> bool:
+        return self.source != "none"
+
+
+class CameraLabeler:
+    """Backbone + prototype memory + l_cam for the frames of one sequence, in order.
+
+    ``backbone``: a ``Backbone`` (default: ``create_backbone(config.features, ...)``).
+    ``scoring``: ``prototype`` (paper) | ``kmeans`` | ``knn``.
+    ``min_patch_fraction``: share of a patch's area in the trajectory mask for it to count.
+    ``min_feats_rule``: ``fraction`` (scale min_refrence_feats from the paper's 28x87 grid to
+    this grid) | ``count`` (use the number as is).
+    """
+
+    def __init__(self, backbone=None, config=None, scoring: str = "prototype",
+                 min_patch_fraction: float = 0.5, min_feats_rule: str = "fraction",
+                 kmeans_k: int = 4, knn_k: int = 10, max_reference: int = 1024):
+        if config is None:
+            from labeler.config import LabelerConfig
+
+            config = LabelerConfig()
+        if scoring not in SCORINGS:
+            raise CameraLabelError(f"scoring: must be one of {SCORINGS}, got {scoring!r}")
+        if min_feats_rule not in MIN_FEATS_RULES:
+            raise CameraLabelError(
+                f"min_feats_rule: must be one of {MIN_FEATS_RULES}, got {min_feats_rule!r}"
+            )
+        if not 0 < min_patch_fraction <= 1:
+            raise CameraLabelError(f"min_patch_fraction: must be in (0, 1], got {min_patch_fraction}")
+        self.config = config
+        self._backbone = backbone
+        self.scoring = scoring
+        self.min_patch_fraction = float(min_patch_fraction)
+        self.min_feats_rule = min_feats_rule
+        self.knn_k = int(knn_k)
+        self.memory = PrototypeMemory(
+            min_feats=config.min_refrence_feats, scoring=scoring, kmeans_k=kmeans_k,
+            max_reference=max_reference,
+        )
+
+    @property
+    def backbone(self):
+        if self._backbone is None:
+            from .registry import create_backbone
+
+            c = self.config
+            self._backbone = create_backbone(
+                c.features, checkpoint=c.features_checkpoint, device=c.features_device,
+                batch_size=c.features_batch_size,
+            )
+        return self._backbone
+
+    def reset(self) -> None:
+        """Forget the remembered prototype (a new sequence starts)."""
+        self.memory.reset()
+
+    def label_from_features(self, features: np.ndarray, trajectory_mask: np.ndarray,
+                            image_shape: tuple[int, int] | None = None) -> CameraLabel:
+        """One frame from its (h, w, D) features; updates the prototype memory."""
+        f = np.asarray(features, np.float32)
+        if f.ndim != 3:
+            raise CameraLabelError(f"features: expected (h, w, D), got shape {f.shape}")
+        mask = np.asarray(trajectory_mask)
+        if mask.ndim != 2:
+            raise CameraLabelError(f"trajectory_mask: expected (H, W), got shape {mask.shape}")
+        shape = tuple(mask.shape) if image_shape is None else tuple(image_shape)
+        if shape != mask.shape:
+            raise CameraLabelError(
+                f"trajectory_mask: shape {mask.shape} differs from the image {shape}"
+            )
+        grid = f.shape[:2]
+        traj = trajectory_patches(mask.astype(bool), grid, self.min_patch_fraction)
+        need = min_feats_for_grid(self.config.min_refrence_feats, grid, self.min_feats_rule)
+        ref, source, n = self.memory.update(f, traj, min_feats=need)
+        if ref is None:
+            nan = np.full(grid, np.nan, np.float32)
+            return CameraLabel(np.full(shape, np.nan, np.float32), nan, nan.copy(), traj,
+                               source, n, need)
+        C, lp = camera_patch_label(f, ref, self.config.camera_label_std, self.scoring, self.knn_k)
+        return CameraLabel(upsample_patch_label(lp, shape), lp, C.astype(np.float32), traj,
+                           source, n, need)
+
+    def label(self, image: np.ndarray, trajectory_mask: np.ndarray) -> CameraLabel:
+        """One frame: (H, W, 3) uint8 RGB image and its (H, W) trajectory mask."""
+        return self.label_batch([image], [trajectory_mask])[0]
+
+    def label_batch(self, images, trajectory_masks) -> list[CameraLabel]:
+        """Frames of one sequence in order (features batched; memory carried in order)."""
+        images = list(images)
+        masks = list(trajectory_masks)
+        if len(images) != len(masks):
+            raise CameraLabelError(
+                f"trajectory_masks: {len(masks)} masks for {len(images)} images"
+            )
+        if not images:
+            return []
+        shapes = {np.asarray(im).shape for im in images}
+        if len(shapes) != 1:
+            raise CameraLabelError(f"images: a batch must share one size, got {sorted(shapes)}")
+        feats = self.backbone.features(np.stack([np.asarray(im) for im in images]))
+        H, W = np.asarray(images[0]).shape[:2]
+        return [self.label_from_features(f, m, (H, W)) for f, m in zip(feats, masks)]

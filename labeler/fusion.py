@@ -1,0 +1,74 @@
+"""Method step 12: fusing pixel labels, NaN meaning "unknown".
+
+The paper: where the lidar label is known, l = mean(l_lidar, l_cam); beyond it, l_cam alone.
+Generalised for the ablation (paper Table 1: C, H, G, H+G, C+H, C+G, C+H+G): ``fuse_labels``
+takes any list of (H, W) pixel labels and returns, per pixel, the mean over the labels known
+there.  Where none is known the rule is ``unknown`` (default 0.0: no evidence of road is
+background, which is what thresholding and the CRF need; pass ``np.nan`` to keep it unknown).
+
+How the components combine (the pipeline's job; this module gives the pieces):
+* H, G, H+G are lidar-only: their per-point labels (H+G: mean(l_h, l_g) per point, step 9)
+  are interpolated to one lidar pixel label (step 10), which is the only input here;
+* C+H, C+G, C+H+G: ``fuse_labels([l_lidar, l_cam])`` with l_lidar from the chosen lidar
+  components; note that C+H+G is mean(l_cam, mean(l_h, l_g)), not a mean of three.
+"""
+from __future__ import annotations
+
+from typing import Iterable, Sequence
+
+import numpy as np
+
+COMPONENT_LETTERS = {"C": "camera", "H": "height", "G": "gradient"}
+COMPONENTS = ("camera", "height", "gradient")
+
+
+class FusionError(ValueError):
+    """Bad labels or component names; the message names the input."""
+
+
+def fuse_labels(labels: Sequence[np.ndarray | None], unknown: float = 0.0) -> np.ndarray:
+    """Per-pixel mean of the known (non-NaN) labels; ``unknown`` where none is known.
+
+    ``None`` entries (a component that produced nothing for this frame) are skipped.
+    """
+    arrs = [np.asarray(l, np.float32) for l in labels if l is not None]
+    if not arrs:
+        raise FusionError("labels: nothing to fuse (every label is None)")
+    shape = arrs[0].shape
+    if len(shape) != 2:
+        raise FusionError(f"labels[0]: expected an (H, W) label, got shape {shape}")
+    for i, a in enumerate(arrs[1:], 1):
+        if a.shape != shape:
+            raise FusionError(f"labels[{i}]: shape {a.shape} differs from labels[0] {shape}")
+    stack = np.stack(arrs)
+    known = ~np.isnan(stack)
+    n = known.sum(axis=0)
+    total = np.where(known, stack, 0.0).sum(axis=0, dtype=np.float32)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fused = total / n
+    return np.where(n > 0, fused, np.float32(unknown)).astype(np.float32)
+
+
+def fuse_lidar_camera(l_lidar: np.ndarray | None, l_cam: np.ndarray | None,
+                      unknown: float = 0.0) -> np.ndarray:
+    """The paper's rule: mean where both are known, either one alone where only it is."""
+    return fuse_labels([l_lidar, l_cam], unknown=unknown)
+
+
+def parse_components(spec: str | Iterable[str]) -> tuple[str, ...]:
+    """``"C+H+G"`` (or ``["camera", "height"]``) -> canonical component names, in order C, H, G."""
+    if isinstance(spec, str):
+        parts = [p.strip() for p in spec.replace(",", "+").split("+") if p.strip()]
+    else:
+        parts = [str(p).strip() for p in spec]
+    if not parts:
+        raise FusionError("components: empty, expected some of C, H, G")
+    names = set()
+    for p in parts:
+        name = COMPONENT_LETTERS.get(p.upper(), p.lower())
+        if name not in COMPONENTS:
+            raise FusionError(
+                f"components: unknown component {p!r} (known: C/camera, H/height, G/gradient)"
+            )
+        names.add(name)
+    return tuple(c for c in COMPONENTS if c in names)

@@ -1,0 +1,443 @@
+"""Camera side (method step 11): backbone registry, efficientnet-lite0, dinov2 loading,
+prototype 200-rule and memory, the l_cam formula."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from labeler.camera import (
+    Backbone,
+    BackboneError,
+    CameraLabeler,
+    CameraLabelError,
+    PrototypeMemory,
+    camera_label_from_similarity,
+    camera_patch_label,
+    create_backbone,
+    list_backbones,
+    min_feats_for_grid,
+    normalised_similarity,
+    patch_fraction,
+    prototype_update,
+    register_backbone,
+    trajectory_patches,
+    upsample_patch_label,
+)
+from labeler.camera import registry
+from labeler.config import LabelerConfig
+
+KITTI = Path("/work/shared/data/kitti-object-000114/000114_image.png")
+# KITTI 000114 (1242x375): the ego lane in front of the car, and open sky above the street.
+TRAJ_POLY = np.array([(380, 375), (900, 375), (690, 250), (575, 250)], np.int32)
+SKY = (slice(0, 60), slice(650, 800))
+
+
+def kitti_image() -> np.ndarray:
+    img = cv2.imread(str(KITTI))
+    assert img is not None, f"missing test image {KITTI}"
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def poly_mask(shape, poly) -> np.ndarray:
+    m = np.zeros(shape, np.uint8)
+    cv2.fillPoly(m, [poly], 1)
+    return m.astype(bool)
+
+
+# --------------------------------------------------------------------------- registry
+def test_registry_lists_builtin_backbones():
+    names = list_backbones()
+    assert "efficientnet-lite0" in names and "dinov2" in names
+    assert names == sorted(names)
+
+
+def test_unknown_backbone_names_the_known_ones():
+    with pytest.raises(BackboneError) as e:
+        create_backbone("resnet-9000")
+    msg = str(e.value)
+    assert "resnet-9000" in msg and "efficientnet-lite0" in msg and "dinov2" in msg
+    assert msg.startswith("features:")
+
+
+class _MeanColour(Backbone):
+    """A tiny test backbone: the mean RGB of 8x8 cells."""
+
+    name = "test-mean-colour"
+    patch_size = 8
+    dim = 3
+
+    def __init__(self, checkpoint=None, device="auto", batch_size=2):
+        super().__init__(device="cpu", batch_size=batch_size)
+
+    def input_size(self, h, w):
+        return (max(8, h // 8 * 8), max(8, w // 8 * 8))
+
+    def _forward(self, x):
+        import torch.nn.functional as F
+
+        return F.avg_pool2d(x, 8)
+
+
+@pytest.fixture
+def custom_backbone():
+    register_backbone("test-mean-colour")(_MeanColour)
+    yield
+    registry._REGISTRY.pop("test-mean-colour", None)
+
+
+def test_register_backbone_makes_it_creatable(custom_backbone):
+    assert "test-mean-colour" in list_backbones()
+    bb = create_backbone("test-mean-colour")
+    imgs = np.zeros((3, 32, 48, 3), np.uint8)
+    imgs[1] = 255
+    f = bb.features(imgs)  # 3 images in batches of 2
+    assert f.shape == (3, 4, 6, 3) and f.dtype == np.float32
+    # white minus black, in normalised units: 1 / std per channel
+    np.testing.assert_allclose(f[1, 0, 0] - f[0, 0, 0], 1 / np.array(registry.IMAGENET_STD), rtol=1e-5)
+    with pytest.raises(BackboneError, match="already registered"):
+        register_backbone("test-mean-colour")(type("Other", (_MeanColour,), {}))
+
+
+def test_features_reject_bad_images(custom_backbone):
+    bb = create_backbone("test-mean-colour")
+    with pytest.raises(BackboneError, match="images: expected uint8"):
+        bb.features(np.zeros((1, 32, 32, 3), np.float32))
+    with pytest.raises(BackboneError, match="images"):
+        bb.features(np.zeros((32, 32), np.uint8))
+
+
+def test_bad_device_is_named():
+    with pytest.raises(BackboneError, match="features_device"):
+        registry.resolve_device("tpu")
+
+
+# --------------------------------------------------------------------------- efficientnet
+@pytest.fixture(scope="module")
+def effnet():
+    return create_backbone("efficientnet-lite0", device="cpu")
+
+
+@pytest.fixture(scope="module")
+def kitti_feats(effnet):
+    return effnet.features(kitti_image())
+
+
+def test_efficientnet_shape_and_determinism(effnet, kitti_feats):
+    img = kitti_image()  # 375 x 1242 -> input 384 x 1248 -> stride-8 grid 48 x 156
+    assert effnet.patch_size == effnet.stride == 8
+    assert effnet.grid_shape(*img.shape[:2]) == (48, 156)
+    assert kitti_feats.shape == (1, 48, 156, effnet.dim) and kitti_feats.dtype == np.float32
+    assert effnet.dim == 80 + 192  # default layers stage4 + stage6
+    assert np.isfinite(kitti_feats).all()
+    # each stage L2-normalised per cell
+    norms = np.linalg.norm(kitti_feats[0, :, :, :80], axis=-1)
+    np.testing.assert_allclose(norms[norms > 0.5], 1.0, atol=1e-4)
+    again = effnet.features(img[None])
+    np.testing.assert_array_equal(again, kitti_feats)
+
+
+def test_efficientnet_road_patches_resemble_each_other_more_than_sky(kitti_feats):
+    f = kitti_feats[0]
+    traj = trajectory_patches(poly_mask((375, 1242), TRAJ_POLY), f.shape[:2])
+    sky = np.zeros((375, 1242), bool)
+    sky[SKY] = True
+    skyp = trajectory_patches(sky, f.shape[:2])
+    assert traj.sum() > 300 and skyp.sum() > 50
+    unit = f / np.linalg.norm(f, axis=-1, keepdims=True)
+    road, sk = unit[traj], unit[skyp]
+    road_road = (road @ road.T).mean()
+    road_sky = (road @ sk.T).mean()
+    assert road_road > road_sky + 0.15, (road_road, road_sky)
+
+
+def test_camera_label_on_kitti_is_high_on_the_road(effnet, kitti_feats):
+    img = kitti_image()
+    cam = CameraLabeler(effnet, LabelerConfig())
+    res = cam.label_from_features(kitti_feats[0], poly_mask(img.shape[:2], TRAJ_POLY))
+    assert res.source == "current" and res.n_trajectory_patches >= res.min_feats
+    assert res.label.shape == img.shape[:2] and res.label.dtype == np.float32
+    assert np.nanmax(res.patch_label) == pytest.approx(1.0)
+    road_rows = res.label[330:375, 450:800].mean()
+    assert road_rows > 0.8 and res.label[SKY].mean() < road_rows - 0.3
+
+
+def test_efficientnet_layers_and_stride_are_configurable():
+    bb = create_backbone("efficientnet-lite0", device="cpu", layers=("stage3",), stride=16)
+    f = bb.features(np.full((64, 96, 3), 128, np.uint8))
+    assert f.shape == (1, 4, 6, 40)
+    with pytest.raises(BackboneError, match="layers: unknown stage 'stage9'"):
+        create_backbone("efficientnet-lite0", device="cpu", layers=("stage9",))
+    with pytest.raises(BackboneError, match="stride"):
+        create_backbone("efficientnet-lite0", device="cpu", stride=12)
+
+
+def test_efficientnet_bad_checkpoint_is_named(tmp_path):
+    missing = tmp_path / "nope.pth"
+    with pytest.raises(BackboneError, match=f"features_checkpoint {missing}: no such file"):
+        create_backbone("efficientnet-lite0", checkpoint=missing, device="cpu")
+    junk = tmp_path / "junk.pth"
+    junk.write_bytes(b"not a torch file")
+    with pytest.raises(BackboneError, match=str(junk)):
+        create_backbone("efficientnet-lite0", checkpoint=junk, device="cpu")
+
+
+# --------------------------------------------------------------------------- dinov2
+def _randomise(model, seed=0):
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith("gamma"):  # layer scale: make the blocks matter
+                p.copy_(0.3 + 0.2 * torch.rand(p.shape, generator=g))
+            elif name in ("cls_token", "reg_token", "pos_embed"):
+                p.copy_(torch.randn(p.shape, generator=g) * 0.5)
+    return model.eval()
+
+
+def _small_gelu_vit(img_size=(42, 70)):
+    import timm
+
+    return _randomise(timm.create_model(
+        "vit_small_patch14_reg4_dinov2", pretrained=False, img_size=img_size, depth=2))
+
+
+def _small_swiglu_vit(img_size=(42, 70)):
+    """ViT-g's design (SwiGLU MLP, SiLU, 4 registers) at 128-d, depth 3."""
+    import torch.nn as nn
+    from timm.layers import SwiGLUPacked
+    from timm.models.vision_transformer import VisionTransformer
+
+    return _randomise(VisionTransformer(
+        img_size=img_size, patch_size=14, embed_dim=128, depth=3, num_heads=2, init_values=1e-5,
+        mlp_ratio=2.66667 * 2, mlp_layer=SwiGLUPacked, act_layer=nn.SiLU, reg_tokens=4,
+        no_embed_class=True, num_classes=0), seed=1)
+
+
+def _to_original_dinov2(sd: dict, chunk: bool = False) -> dict:
+    """timm keys -> facebookresearch DINOv2 keys (the inverse of the loader's conversion)."""
+    import re
+
+    import torch
+
+    out = {}
+    pos0 = torch.randn(1, 1, sd["pos_embed"].shape[-1]) * 0.1
+    out["pos_embed"] = torch.cat([pos0, sd["pos_embed"]], dim=1)
+    out["cls_token"] = sd["cls_token"] - pos0
+    out["register_tokens"] = sd["reg_token"]
+    out["mask_token"] = torch.zeros(1, sd["pos_embed"].shape[-1])
+    swiglu = sd["blocks.0.mlp.fc2.weight"].shape[1] * 2 == sd["blocks.0.mlp.fc1.weight"].shape[0]
+    for k, v in sd.items():
+        if k in ("pos_embed", "cls_token", "reg_token"):
+            continue
+        if swiglu:
+            k = k.replace("mlp.fc1.", "mlp.w12.").replace("mlp.fc2.", "mlp.w3.")
+        if chunk:
+            k = re.sub(r"^blocks\.(\d+)\.", r"blocks.0.\1.", k)
+        out[k] = v
+    return out
+
+
+def _reference_tokens(model, img: np.ndarray) -> np.ndarray:
+    """Patch tokens straight from the in-memory model (ImageNet-normalised input)."""
+    import torch
+
+    x = torch.from_numpy(img).permute(2, 0, 1)[None].float() / 255
+    mean = torch.tensor(registry.IMAGENET_MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(registry.IMAGENET_STD).view(1, 3, 1, 1)
+    with torch.no_grad():
+        t = model.forward_features((x - mean) / std)[:, model.num_prefix_tokens:]
+    gh, gw = model.patch_embed.grid_size
+    return t.reshape(gh, gw, -1).numpy()
+
+
+@pytest.mark.parametrize("fmt", ["timm", "dinov2", "dinov2-chunked"])
+@pytest.mark.parametrize("make", [_small_gelu_vit, _small_swiglu_vit], ids=["gelu", "swiglu"])
+def test_dinov2_loads_both_formats_and_matches_the_model(tmp_path, fmt, make):
+    import torch
+
+    model = make()
+    sd = model.state_dict()
+    if fmt != "timm":
+        sd = _to_original_dinov2(sd, chunk=fmt.endswith("chunked"))
+        assert "register_tokens" in sd and "mask_token" in sd
+    path = tmp_path / f"{fmt}.pth"
+    torch.save(sd, path)
+    bb = create_backbone("dinov2", checkpoint=path, device="cpu", input_size=(42, 70))
+    assert bb.checkpoint_format == ("timm" if fmt == "timm" else "dinov2")
+    assert bb.patch_size == 14 and bb.dim == model.embed_dim
+    assert bb.architecture["depth"] == len(model.blocks)
+    assert bb.architecture["swiglu"] == (make is _small_swiglu_vit)
+    img = np.random.default_rng(0).integers(0, 256, (42, 70, 3), dtype=np.uint8)
+    f = bb.features(img)
+    assert f.shape == (1, 3, 5, model.embed_dim)
+    np.testing.assert_allclose(f[0], _reference_tokens(model, img), atol=2e-5, rtol=1e-4)
+    # another image size is resized to the model's input: same grid
+    assert bb.features(np.zeros((2, 50, 90, 3), np.uint8)).shape == (2, 3, 5, model.embed_dim)
+
+
+def test_dinov2_resamples_a_square_position_grid(tmp_path):
+    import torch
+
+    model = _small_gelu_vit(img_size=(56, 56))  # a 4 x 4 grid, like the 37 x 37 release
+    path = tmp_path / "square.pth"
+    torch.save(_to_original_dinov2(model.state_dict()), path)
+    bb = create_backbone("dinov2", checkpoint=path, device="cpu", input_size=(42, 98))
+    assert tuple(bb.model.pos_embed.shape) == (1, 3 * 7, 384)
+    f = bb.features(np.zeros((42, 98, 3), np.uint8))
+    assert f.shape == (1, 3, 7, 384) and np.isfinite(f).all()
+
+
+def test_dinov2_from_config_through_the_camera_labeler(tmp_path):
+    import torch
+
+    path = tmp_path / "g.pth"
+    torch.save(_small_swiglu_vit(img_size=(28, 28)).state_dict(), path)
+    cfg = LabelerConfig(features="dinov2", features_checkpoint=str(path), features_device="cpu")
+    cam = CameraLabeler(config=cfg)
+    assert cam.backbone.name == "dinov2" and cam.backbone.grid_shape(400, 1224) == (28, 87)
+    img = np.random.default_rng(2).integers(0, 256, (400, 1224, 3), dtype=np.uint8)
+    mask = np.zeros((400, 1224), bool)
+    mask[200:, 300:900] = True  # ~14 x 43 = 600 patches >= 200
+    res = cam.label(img, mask)
+    assert res.source == "current" and res.min_feats == 200
+    assert res.label.shape == (400, 1224) and np.isfinite(res.label).all()
+
+
+def test_dinov2_checkpoint_errors_name_the_path(tmp_path):
+    import torch
+
+    with pytest.raises(BackboneError, match="features_checkpoint: the dinov2 backbone needs"):
+        create_backbone("dinov2", device="cpu")
+    missing = tmp_path / "dinov2_vitg14_reg4_pretrain.pth"
+    with pytest.raises(BackboneError, match=f"features_checkpoint {missing}: no such file"):
+        create_backbone("dinov2", checkpoint=missing, device="cpu")
+    foreign = tmp_path / "foreign.pth"
+    torch.save({"conv1.weight": torch.zeros(3, 3, 3, 3)}, foreign)
+    with pytest.raises(BackboneError, match=f"{foreign}: not a DINOv2 ViT checkpoint"):
+        create_backbone("dinov2", checkpoint=foreign, device="cpu")
+    from labeler.camera.efficientnet import default_checkpoint
+
+    with pytest.raises(BackboneError, match="not a DINOv2 ViT checkpoint"):
+        create_backbone("dinov2", checkpoint=default_checkpoint(), device="cpu")
+
+
+# --------------------------------------------------------------------------- prototype
+def test_trajectory_patches_half_rule():
+    mask = np.zeros((8, 8), bool)
+    mask[0:4, 0:2] = True  # patch (0, 0): exactly half of its 16 px
+    mask[4:8, 4:7] = True  # patch (1, 1): 12 / 16
+    mask[0:3, 4:6] = True  # patch (0, 1): 6 / 16, under half
+    np.testing.assert_allclose(patch_fraction(mask, (2, 2)), [[0.5, 6 / 16], [0, 0.75]])
+    np.testing.assert_array_equal(trajectory_patches(mask, (2, 2)), [[True, False], [False, True]])
+    np.testing.assert_array_equal(trajectory_patches(mask, (2, 2), min_fraction=1.0),
+                                  np.zeros((2, 2), bool))
+    with pytest.raises(CameraLabelError, match="trajectory_mask"):
+        trajectory_patches(np.zeros((8, 8, 3)), (2, 2))
+
+
+def test_min_feats_scales_with_the_grid():
+    assert min_feats_for_grid(200, (28, 87)) == 200
+    assert min_feats_for_grid(200, (56, 174)) == 800
+    assert min_feats_for_grid(200, (48, 156), rule="count") == 200
+    with pytest.raises(CameraLabelError, match="min_feats_rule"):
+        min_feats_for_grid(200, (28, 87), rule="area")
+
+
+def _grid_feats(h=20, w=20, d=4, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.normal(size=(h, w, d)).astype(np.float32)
+
+
+def test_prototype_200_rule():
+    f = _grid_feats()
+    pm = np.zeros((20, 20), bool)
+    pm.flat[:199] = True
+    ref, src, n = prototype_update(f, pm, 200, previous=None)
+    assert (ref, src, n) == (None, "none", 199)
+    prev = np.ones((1, 4), np.float32)
+    ref, src, _ = prototype_update(f, pm, 200, previous=prev)
+    assert src == "memory" and ref is prev
+    pm.flat[199] = True
+    ref, src, n = prototype_update(f, pm, 200, previous=prev)
+    assert src == "current" and n == 200
+    np.testing.assert_allclose(ref[0], f[pm].mean(axis=0), rtol=1e-5)
+
+
+def test_prototype_memory_carries_the_last_good_prototype():
+    mem = PrototypeMemory(min_feats=200)
+    enough = np.zeros((20, 20), bool)
+    enough[10:] = True  # 200 patches
+    few = np.zeros((20, 20), bool)
+    few[19] = True
+    f1, f2, f3 = _grid_feats(seed=1), _grid_feats(seed=2), _grid_feats(seed=3)
+    r1, s1, _ = mem.update(f1, enough)
+    r2, s2, _ = mem.update(f2, few)
+    assert (s1, s2) == ("current", "memory")
+    np.testing.assert_array_equal(r2, r1)
+    r3, s3, _ = mem.update(f3, enough)
+    assert s3 == "current" and not np.allclose(r3, r1)
+    mem.reset()
+    assert mem.update(f2, few)[1] == "none"
+
+
+def test_camera_labeler_without_prototype_is_unknown_not_a_crash():
+    cam = CameraLabeler(backbone=object(), config=LabelerConfig())
+    f = _grid_feats(28, 87, 8)
+    res = cam.label_from_features(f, np.zeros((56, 174), bool))
+    assert res.source == "none" and not res.known
+    assert res.label.shape == (56, 174) and np.isnan(res.label).all()
+    ok = np.zeros((56, 174), bool)
+    ok[28:, :] = True  # 14 x 87 patches
+    assert cam.label_from_features(f, ok).source == "current"
+    res = cam.label_from_features(f, np.zeros((56, 174), bool))
+    assert res.source == "memory" and np.isfinite(res.label).all()
+
+
+# --------------------------------------------------------------------------- l_cam formula
+def test_camera_label_formula_by_hand():
+    f = np.array([[[2, 0], [0, 1]], [[1, 1], [-1, 0]]], np.float32)  # (2, 2, D=2)
+    proto = np.array([[3, 0]], np.float32)
+    C, l = camera_patch_label(f, proto, sigma_C=0.6)
+    np.testing.assert_allclose(C, [[1, 0], [2 ** -0.5, -1]], atol=1e-6)
+    # max C = 1: C_norm = C;  l = exp(-(1 - C)^2 / 0.36)
+    want = np.exp(-np.square(1 - np.array([[1, 0], [2 ** -0.5, -1]])) / 0.36)
+    np.testing.assert_allclose(l, want, rtol=1e-5)
+    np.testing.assert_allclose(l, [[1, 0.0621765], [0.787970, 1.49453e-5]], rtol=1e-4)
+
+
+def test_similarity_normalised_by_the_frame_maximum():
+    np.testing.assert_allclose(normalised_similarity(np.array([0.5, 0.25, -0.1])), [1, 0.5, -0.2])
+    np.testing.assert_allclose(normalised_similarity(np.array([-0.5, -0.25])), [-0.5, -0.25])
+    np.testing.assert_allclose(camera_label_from_similarity(np.array([1.0, 0.4]), 0.6),
+                               [1.0, np.exp(-1.0)], rtol=1e-6)
+    with pytest.raises(CameraLabelError, match="camera_label_std"):
+        camera_label_from_similarity(np.array([1.0]), 0.0)
+
+
+def test_upsampling_aligns_patch_centres():
+    up = upsample_patch_label(np.array([[0.0, 1.0]], np.float32), (2, 4))
+    # patch centres at x = 0.5 and 2.5: pixel 0 clamps, 1 and 2 interpolate, 3 clamps
+    np.testing.assert_allclose(up, [[0, 0.25, 0.75, 1]] * 2, atol=1e-6)
+    assert np.isnan(upsample_patch_label(np.full((2, 2), np.nan), (4, 4))).all()
+
+
+@pytest.mark.parametrize("scoring", ["prototype", "kmeans", "knn"])
+def test_alternative_scorings_separate_road_from_background(scoring):
+    rng = np.random.default_rng(5)
+    road_dir, bg_dir = np.array([1, 0, 0, 0.0]), np.array([0, 1, 0, 0.0])
+    f = np.where(np.arange(20)[:, None, None] >= 10, road_dir, bg_dir)[:, :, :] * np.ones((20, 20, 4))
+    f = (f + 0.2 * rng.normal(size=f.shape)).astype(np.float32)
+    mask = np.zeros((40, 40), bool)
+    mask[24:, 10:30] = True  # inside the road half
+    cam = CameraLabeler(backbone=object(), config=LabelerConfig(min_refrence_feats=10),
+                        scoring=scoring, min_feats_rule="count")
+    res = cam.label_from_features(f, mask)
+    assert res.source == "current"
+    assert res.patch_label[10:].mean() > 0.8 and res.patch_label[:10].mean() < 0.3
+    assert np.nanmax(res.patch_label) == pytest.approx(1.0)
+    with pytest.raises(CameraLabelError, match="scoring"):
+        CameraLabeler(backbone=object(), scoring="svm")

@@ -1,0 +1,121 @@
+"""Fusion (method step 12) and the dense CRF (step 13)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from labeler.config import LabelerConfig
+from labeler.crf import (
+    CRFError,
+    CRFParams,
+    binary_label,
+    crf_marginal,
+    crf_refine,
+    scaled_params,
+    threshold_label,
+    unary_from_label,
+)
+from labeler.fusion import FusionError, fuse_labels, fuse_lidar_camera, parse_components
+from labeler.metrics import confusion
+
+NAN = np.nan
+
+
+# --------------------------------------------------------------------------- fusion
+def test_fusion_rules_of_the_paper():
+    lidar = np.array([[0.2, NAN], [1.0, NAN]], np.float32)
+    cam = np.array([[0.6, 0.7], [NAN, NAN]], np.float32)
+    fused = fuse_lidar_camera(lidar, cam)
+    # both known: mean; beyond lidar: camera; camera unknown: lidar; neither: background 0
+    np.testing.assert_allclose(fused, [[0.4, 0.7], [1.0, 0.0]], rtol=1e-6)
+    kept = fuse_lidar_camera(lidar, cam, unknown=np.nan)
+    assert np.isnan(kept[1, 1]) and kept[0, 0] == pytest.approx(0.4)
+    # a camera that produced nothing (no prototype yet): the lidar label alone
+    np.testing.assert_allclose(fuse_lidar_camera(lidar, None), [[0.2, 0], [1, 0]])
+
+
+def test_fusion_of_any_subset_is_the_mean_of_the_known():
+    a = np.array([[1.0, NAN, 0.0]], np.float32)
+    b = np.array([[0.0, 0.5, NAN]], np.float32)
+    c = np.array([[0.5, NAN, NAN]], np.float32)
+    np.testing.assert_allclose(fuse_labels([a, b, c]), [[0.5, 0.5, 0.0]], rtol=1e-6)
+    np.testing.assert_allclose(fuse_labels([b]), [[0.0, 0.5, 0.0]])
+    with pytest.raises(FusionError, match=r"labels\[1\]: shape"):
+        fuse_labels([a, np.zeros((2, 3))])
+    with pytest.raises(FusionError, match="nothing to fuse"):
+        fuse_labels([None, None])
+
+
+def test_component_names_for_the_ablation():
+    assert parse_components("C+H+G") == ("camera", "height", "gradient")
+    assert parse_components("g+c") == ("camera", "gradient")
+    assert parse_components(["height"]) == ("height",)
+    with pytest.raises(FusionError, match="unknown component 'X'"):
+        parse_components("C+X")
+
+
+# --------------------------------------------------------------------------- CRF
+def _iou(a, b):
+    c = confusion(a, b)
+    return c.tp / (c.tp + c.fp + c.fn)
+
+
+def _edge_scene(seed=0, h=120, w=240):
+    """A dark field and a bright road meeting at a clean vertical edge, plus a noisy label."""
+    rng = np.random.default_rng(seed)
+    gt = np.zeros((h, w), bool)
+    gt[:, 130:] = True
+    img = np.where(gt[..., None], 170, 70) + rng.normal(0, 2, (h, w, 3))
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    # soft label: right on average but wrong in a blurred band and in speckles
+    l = np.where(gt, 0.7, 0.3) + rng.normal(0, 0.3, (h, w))
+    l[:, 110:130] = 0.6  # the label leaks 20 px past the edge
+    return img, np.clip(l, 0, 1).astype(np.float32), gt
+
+
+def test_unary_is_negative_log_probability_clipped():
+    u = unary_from_label(np.array([[0.0, 0.25, 1.0, np.nan]], np.float32))
+    assert u.shape == (2, 4) and u.dtype == np.float32 and np.isfinite(u).all()
+    np.testing.assert_allclose(u[:, 1], [-np.log(0.75), -np.log(0.25)], rtol=1e-5)
+    np.testing.assert_allclose(u[:, 3], [np.log(2), np.log(2)], rtol=1e-5)  # unknown = 0.5
+    assert u[1, 0] == pytest.approx(-np.log(1e-5), rel=1e-4)
+
+
+def test_crf_cleans_a_noisy_label_at_a_clean_edge():
+    img, l, gt = _edge_scene()
+    before = _iou(threshold_label(l), gt)
+    full = crf_refine(img, l, CRFParams(), mode="full")
+    after = _iou(full, gt)
+    assert before < 0.8 and after > before + 0.1 and after > 0.95, (before, after)
+    for scale in (None, 0.5):  # the default FAST_SCALE, and half resolution
+        fast = crf_refine(img, l, CRFParams(), mode="fast", scale=scale)
+        assert fast.shape == gt.shape and fast.dtype == bool
+        # not worse than the full CRF beyond the tolerance, and close to its mask
+        assert _iou(fast, gt) >= after - 0.005, (scale, _iou(fast, gt), after)
+        assert _iou(fast, full) > 0.97
+
+
+def test_crf_parameters_from_config_and_threshold_path():
+    cfg = LabelerConfig(crf_iterations=3, crf_bilateral_srgb=5.0)
+    p = CRFParams.from_config(cfg)
+    assert (p.iterations, p.bilateral_srgb, p.gaussian_sxy) == (3, 5.0, 5.0)
+    s = scaled_params(p, 0.5)
+    assert (s.gaussian_sxy, s.bilateral_sxy, s.bilateral_srgb) == (2.5, 12.5, 5.0)
+    img, l, gt = _edge_scene(1)
+    np.testing.assert_array_equal(binary_label(img, l, LabelerConfig(crf=False)), l > 0.5)
+    with_crf = binary_label(img, l, cfg, mode="full")
+    assert _iou(with_crf, gt) > _iou(l > 0.5, gt)
+    q = crf_marginal(img, l, p, mode="fast", scale=0.5)
+    assert q.shape == l.shape and q.min() >= 0 and q.max() <= 1
+
+
+def test_crf_rejects_bad_input_by_name():
+    img, l, _ = _edge_scene()
+    with pytest.raises(CRFError, match="label: shape"):
+        crf_refine(img, l[:-1])
+    with pytest.raises(CRFError, match="image: expected"):
+        crf_refine(img.astype(np.float32), l)
+    with pytest.raises(CRFError, match="crf_mode"):
+        crf_refine(img, l, mode="quick")
+    with pytest.raises(CRFError, match="crf_scale"):
+        crf_refine(img, l, mode="fast", scale=1.5)
