@@ -26,5 +26,8 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m bench
 
+proto: $(STAMP)
+	$(BIN)/python -m service.codegen --force
+
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) build *.egg-info

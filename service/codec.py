@@ -1,0 +1,242 @@
+"""Decode and validate what arrives over the wire; encode masks and soft maps to send back.
+
+Every rejection is an :class:`InputError` whose message starts with the field it is about
+(``image.raw.data: ...``); :class:`TooLarge` marks inputs beyond the configured limits.
+The servicers turn them into INVALID_ARGUMENT / RESOURCE_EXHAUSTED.  Works on the generated
+message objects by field name only, so it imports no generated code.
+"""
+from __future__ import annotations
+
+import struct
+
+import cv2
+import grpc
+import numpy as np
+
+# Enum values of roadtrace.v1 (segmentation.proto).
+PIXEL_FORMAT_RGB8, PIXEL_FORMAT_BGR8, PIXEL_FORMAT_GRAY8 = 1, 2, 3
+MASK_ENCODING_PNG, MASK_ENCODING_RAW = 0, 1
+RING_TYPE_INT32, RING_TYPE_UINT16 = 0, 1
+_CHANNELS = {PIXEL_FORMAT_RGB8: 3, PIXEL_FORMAT_BGR8: 3, PIXEL_FORMAT_GRAY8: 1}
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+class InputError(ValueError):
+    """Malformed input; ``str(e)`` is ``"<field>: <what is wrong>"``."""
+
+    code = grpc.StatusCode.INVALID_ARGUMENT
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+class TooLarge(InputError):
+    """Well-formed input beyond a configured limit."""
+
+    code = grpc.StatusCode.RESOURCE_EXHAUSTED
+
+
+# --------------------------------------------------------------------------- images in
+def encoded_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a PNG or JPEG header without decoding; None if not found."""
+    if data[:8] == _PNG_MAGIC and len(data) >= 24 and data[12:16] == b"IHDR":
+        w, h = struct.unpack(">II", data[16:24])
+        return int(w), int(h)
+    if data[:2] == b"\xff\xd8":
+        i, n = 2, len(data)
+        while i + 4 <= n:
+            if data[i] != 0xFF:
+                return None
+            marker = data[i + 1]
+            if marker == 0xFF:  # fill byte
+                i += 1
+                continue
+            if marker in (0x01, 0xD8) or 0xD0 <= marker <= 0xD7:
+                i += 2
+                continue
+            if marker in _JPEG_SOF and i + 9 <= n:
+                h, w = struct.unpack(">HH", data[i + 5 : i + 9])
+                return int(w), int(h)
+            if marker == 0xDA:  # start of scan before any frame header
+                return None
+            (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+            i += 2 + length
+    return None
+
+
+def _check_pixels(field: str, w: int, h: int, max_pixels: int) -> None:
+    if w * h > max_pixels:
+        raise TooLarge(field, f"{w}x{h} = {w * h} pixels exceeds max_image_pixels = {max_pixels}")
+
+
+def decode_image(msg, field: str = "image", max_pixels: int = 4096 * 4096) -> np.ndarray:
+    """An ``Image`` message -> (H, W, 3) uint8 RGB."""
+    kind = msg.WhichOneof("source") if msg is not None else None
+    if kind is None:
+        raise InputError(field, "missing (set encoded or raw)")
+    if kind == "encoded":
+        return _decode_encoded(bytes(msg.encoded), f"{field}.encoded", max_pixels)
+    return _decode_raw(msg.raw, f"{field}.raw", max_pixels)
+
+
+def _decode_encoded(data: bytes, field: str, max_pixels: int) -> np.ndarray:
+    if not data:
+        raise InputError(field, "empty")
+    if not (data[:8] == _PNG_MAGIC or data[:2] == b"\xff\xd8"):
+        raise InputError(field, "not a JPEG or PNG image")
+    size = encoded_size(data)
+    if size is not None:
+        if 0 in size:
+            raise InputError(field, f"image header gives size {size[0]}x{size[1]}")
+        _check_pixels(field, *size, max_pixels)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(field, f"cannot decode the image ({len(data)} bytes)")
+    _check_pixels(field, img.shape[1], img.shape[0], max_pixels)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _decode_raw(raw, field: str, max_pixels: int) -> np.ndarray:
+    if raw.format not in _CHANNELS:
+        raise InputError(f"{field}.format", "must be RGB8, BGR8 or GRAY8")
+    h, w, c = int(raw.height), int(raw.width), _CHANNELS[raw.format]
+    if h == 0 or w == 0:
+        raise InputError(f"{field}.height" if h == 0 else f"{field}.width", "must be > 0")
+    _check_pixels(field, w, h, max_pixels)
+    if len(raw.data) != h * w * c:
+        raise InputError(
+            f"{field}.data",
+            f"{len(raw.data)} bytes do not match height*width*channels = {h}*{w}*{c} = {h * w * c}",
+        )
+    arr = np.frombuffer(raw.data, np.uint8).reshape(h, w, c)
+    if raw.format == PIXEL_FORMAT_BGR8:
+        return np.ascontiguousarray(arr[:, :, ::-1])
+    if raw.format == PIXEL_FORMAT_GRAY8:
+        return np.repeat(arr, 3, axis=2)
+    return arr.copy()  # writable, independent of the message buffer
+
+
+def raw_image_fields(rgb: np.ndarray) -> dict:
+    """Keyword arguments of a RawImage message holding an (H, W, 3) RGB or (H, W) image."""
+    a = np.ascontiguousarray(rgb, dtype=np.uint8)
+    if a.ndim == 2:
+        return {"height": a.shape[0], "width": a.shape[1], "format": PIXEL_FORMAT_GRAY8, "data": a.tobytes()}
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise ValueError(f"image: expected (H, W, 3) or (H, W), got {a.shape}")
+    return {"height": a.shape[0], "width": a.shape[1], "format": PIXEL_FORMAT_RGB8, "data": a.tobytes()}
+
+
+# --------------------------------------------------------------------------- arrays in
+def decode_points(data: bytes, field: str, max_points: int) -> np.ndarray:
+    """Packed float32 little-endian xyz -> (N, 3) float64; rejects NaN/inf."""
+    if len(data) % 12:
+        raise InputError(field, f"{len(data)} bytes is not a whole number of float32 xyz points (12 bytes each)")
+    n = len(data) // 12
+    if n > max_points:
+        raise TooLarge(field, f"{n} points exceeds max_scan_points = {max_points}")
+    pts = np.frombuffer(data, "<f4").reshape(n, 3)
+    bad = ~np.isfinite(pts).all(axis=1)
+    if bad.any():
+        raise InputError(field, f"contains NaN or infinite values ({int(bad.sum())} points, first at {int(np.argmax(bad))})")
+    return pts.astype(np.float64)
+
+
+def decode_ring(data: bytes, ring_type: int, n_points: int, n_rings: int, field: str) -> np.ndarray:
+    """Packed ring indices (int32 or uint16 little-endian) -> (N,) int32, checked against the points."""
+    if ring_type not in (RING_TYPE_INT32, RING_TYPE_UINT16):
+        raise InputError(f"{field}_type", f"unknown ring type {ring_type}")
+    size = 4 if ring_type == RING_TYPE_INT32 else 2
+    if len(data) % size:
+        raise InputError(field, f"{len(data)} bytes is not a whole number of {size}-byte ring indices")
+    ring = np.frombuffer(data, "<i4" if size == 4 else "<u2").astype(np.int32)
+    if len(ring) != n_points:
+        raise InputError(field, f"{len(ring)} ring indices but {n_points} points: lengths must agree")
+    if len(ring) and (ring.min() < 0 or ring.max() >= n_rings):
+        raise InputError(field, f"indices must lie in [0, n_rings = {n_rings}), got [{ring.min()}, {ring.max()}]")
+    return ring
+
+
+def decode_floats(values, n: int | None, field: str) -> np.ndarray:
+    """A repeated double field -> float64 array of length n (any length if n is None), finite."""
+    a = np.asarray(list(values), dtype=np.float64)
+    if n is not None and a.size != n:
+        raise InputError(field, f"expected {n} values, got {a.size}")
+    if not np.isfinite(a).all():
+        raise InputError(field, "contains NaN or infinite values")
+    return a
+
+
+# --------------------------------------------------------------------------- maps out
+def _png(img: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:  # pragma: no cover - only impossible shapes fail
+        raise ValueError(f"cannot encode an array of shape {img.shape} as PNG")
+    return buf.tobytes()
+
+
+def fill_mask(msg, mask: np.ndarray, encoding: int) -> None:
+    """Write an (H, W) bool/0-1 mask into a Mask message."""
+    m = np.asarray(mask).astype(bool)
+    msg.height, msg.width = m.shape
+    msg.encoding = encoding
+    if encoding == MASK_ENCODING_RAW:
+        msg.data = m.astype(np.uint8).tobytes()
+    else:
+        msg.data = _png(m.astype(np.uint8) * 255)
+
+
+def fill_soft(msg, soft: np.ndarray, encoding: int) -> None:
+    """Write an (H, W) map in [0, 1] into a SoftMap message (NaN sent as 0)."""
+    s = np.nan_to_num(np.asarray(soft, dtype=np.float32), nan=0.0).clip(0.0, 1.0)
+    msg.height, msg.width = s.shape
+    msg.encoding = encoding
+    if encoding == MASK_ENCODING_RAW:
+        msg.data = s.astype("<f4").tobytes()
+    else:
+        msg.data = _png(soft_to_u8(s))
+
+
+def soft_to_u8(soft: np.ndarray) -> np.ndarray:
+    return np.rint(np.clip(soft, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def read_mask(msg) -> np.ndarray:
+    """A Mask message -> (H, W) bool."""
+    h, w = int(msg.height), int(msg.width)
+    if msg.encoding == MASK_ENCODING_RAW:
+        if len(msg.data) != h * w:
+            raise InputError("mask.data", f"{len(msg.data)} bytes for a {h}x{w} mask")
+        return np.frombuffer(msg.data, np.uint8).reshape(h, w) != 0
+    img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if img is None or img.shape != (h, w):
+        raise InputError("mask.data", f"not a {h}x{w} PNG mask")
+    return img > 127
+
+
+def read_soft(msg) -> np.ndarray:
+    """A SoftMap message -> (H, W) float32 in [0, 1]."""
+    h, w = int(msg.height), int(msg.width)
+    if msg.encoding == MASK_ENCODING_RAW:
+        if len(msg.data) != 4 * h * w:
+            raise InputError("soft.data", f"{len(msg.data)} bytes for a {h}x{w} float32 map")
+        return np.frombuffer(msg.data, "<f4").reshape(h, w).astype(np.float32)
+    img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if img is None or img.shape != (h, w):
+        raise InputError("soft.data", f"not a {h}x{w} PNG map")
+    return img.astype(np.float32) / 255.0
+
+
+def png_bytes_of_mask(msg) -> bytes:
+    """The mask as PNG file bytes (0 / 255), re-encoding a raw mask."""
+    if msg.encoding == MASK_ENCODING_PNG:
+        return bytes(msg.data)
+    return _png(read_mask(msg).astype(np.uint8) * 255)
+
+
+def png_bytes_of_soft(msg) -> bytes:
+    """The soft map as 8-bit PNG file bytes (0..255)."""
+    if msg.encoding == MASK_ENCODING_PNG:
+        return bytes(msg.data)
+    return _png(soft_to_u8(read_soft(msg)))

@@ -1,0 +1,140 @@
+"""The services' configuration: one frozen dataclass, sane defaults, bad values rejected by name."""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+AUTOLABEL_COMPONENTS = ("camera", "height", "gradient")
+# Labeler params that name backbones, files and devices on the server: never set per call.
+SERVER_KEYS = ("features", "features_checkpoint", "features_device", "features_batch_size")
+TOKEN_ENV = "ROADTRACE_TOKEN"
+MiB = 1024 * 1024
+
+
+class ConfigError(ValueError):
+    """A service setting is of the wrong type or out of range; the message names it."""
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    # --- network -------------------------------------------------------------------------
+    host: str = "127.0.0.1"  # bind address; 0.0.0.0 / :: only when asked for
+    port: int = 50051  # 0 = an ephemeral port (the server reports which)
+    workers: int = 8  # gRPC worker threads (a stream holds one for its duration)
+    max_concurrent_rpcs: int | None = 64  # beyond this, calls get RESOURCE_EXHAUSTED
+    max_message_bytes: int = 64 * MiB  # send and receive limit per message
+    grace_s: float = 10.0  # on SIGTERM / stop(): how long in-flight calls may finish
+    # --- security ------------------------------------------------------------------------
+    tls_cert: str | None = None  # PEM certificate chain; with tls_key enables TLS
+    tls_key: str | None = None  # PEM private key
+    token: str | None = dataclasses.field(default=None, repr=False)  # bearer token
+    reflection: bool = True  # gRPC server reflection
+    # --- input limits --------------------------------------------------------------------
+    max_image_pixels: int = 4096 * 4096  # per image (decoded size)
+    max_scan_points: int = 4_000_000  # per lidar scan
+    max_batch_frames: int = 64  # frames per AutolabelBatch call (stream for more)
+    max_batch_images: int = 32  # images per KServe ModelInfer call
+    # --- segment service -----------------------------------------------------------------
+    model: str | None = None  # ONNX file following the segmenter contract
+    providers: tuple[str, ...] = ("CPUExecutionProvider",)
+    threads: int = 0  # onnxruntime intra-op threads; 0 = onnxruntime's choice
+    kserve: bool = True  # also serve inference.GRPCInferenceService (KServe v2)
+    kserve_model_name: str = "road_segmentation"
+    # --- autolabel service ---------------------------------------------------------------
+    params: str | None = None  # labeler params file (YAML/JSON, the authors' names)
+    features: str | None = None  # camera backbone (labeler registry name) overriding params
+    components: tuple[str, ...] = AUTOLABEL_COMPONENTS
+    crf: bool = True  # False: threshold the fused label instead of the CRF (as `autolabel --no-crf`)
+
+    def __post_init__(self):
+        for name in ("providers", "components"):
+            v = getattr(self, name)
+            if isinstance(v, list):
+                object.__setattr__(self, name, tuple(v))
+        _validate(self)
+
+    def replace(self, **changes: Any) -> "ServiceConfig":
+        unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(self)})
+        if unknown:
+            raise ConfigError(f"{unknown[0]}: unknown service setting")
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def tls(self) -> bool:
+        return self.tls_cert is not None
+
+
+def _int(cfg, name: str, lo: int, hi: int | None = None, optional: bool = False) -> None:
+    v = getattr(cfg, name)
+    if v is None and optional:
+        return
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ConfigError(f"{name}: expected an integer, got {v!r}")
+    if v < lo or (hi is not None and v > hi):
+        bound = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
+        raise ConfigError(f"{name}: must be {bound}, got {v}")
+
+
+def _opt_str(cfg, name: str) -> None:
+    v = getattr(cfg, name)
+    if v is not None and (not isinstance(v, str) or not v):
+        raise ConfigError(f"{name}: expected a non-empty string or None, got {v!r}")
+
+
+def _validate(cfg: ServiceConfig) -> None:
+    if not isinstance(cfg.host, str) or not cfg.host.strip():
+        raise ConfigError(f"host: expected an address, got {cfg.host!r}")
+    _int(cfg, "port", 0, 65535)
+    _int(cfg, "workers", 1, 1024)
+    _int(cfg, "max_concurrent_rpcs", 1, optional=True)
+    _int(cfg, "max_message_bytes", 1024, 2**31 - 1)
+    _int(cfg, "max_image_pixels", 1)
+    _int(cfg, "max_scan_points", 1)
+    _int(cfg, "max_batch_frames", 1)
+    _int(cfg, "max_batch_images", 1)
+    _int(cfg, "threads", 0, 1024)
+    if isinstance(cfg.grace_s, bool) or not isinstance(cfg.grace_s, (int, float)) or not (
+        math.isfinite(cfg.grace_s) and cfg.grace_s >= 0
+    ):
+        raise ConfigError(f"grace_s: must be a finite number >= 0, got {cfg.grace_s!r}")
+    for name in ("reflection", "kserve", "crf"):
+        if not isinstance(getattr(cfg, name), bool):
+            raise ConfigError(f"{name}: expected true/false, got {getattr(cfg, name)!r}")
+    for name in ("tls_cert", "tls_key", "model", "params", "features"):
+        _opt_str(cfg, name)
+    if (cfg.tls_cert is None) != (cfg.tls_key is None):
+        missing = "tls_key" if cfg.tls_key is None else "tls_cert"
+        raise ConfigError(f"{missing}: TLS needs both tls_cert and tls_key")
+    if cfg.token is not None:
+        t = cfg.token
+        if not isinstance(t, str) or not t or any(c.isspace() or not (33 <= ord(c) < 127) for c in t):
+            raise ConfigError("token: must be non-empty printable ASCII without spaces")
+    if not isinstance(cfg.kserve_model_name, str) or not cfg.kserve_model_name:
+        raise ConfigError(f"kserve_model_name: expected a non-empty string, got {cfg.kserve_model_name!r}")
+    if not cfg.providers or not all(isinstance(p, str) and p for p in cfg.providers):
+        raise ConfigError(f"providers: expected one or more provider names, got {cfg.providers!r}")
+    if not cfg.components or not all(c in AUTOLABEL_COMPONENTS for c in cfg.components):
+        raise ConfigError(f"components: must be a non-empty subset of {AUTOLABEL_COMPONENTS}, got {cfg.components!r}")
+    if len(set(cfg.components)) != len(cfg.components):
+        raise ConfigError(f"components: listed twice in {cfg.components!r}")
+
+
+def read_token(path: str | None) -> str | None:
+    """The bearer token from a file (first line), else from $ROADTRACE_TOKEN, else None.
+
+    Tokens are never taken from the command line, where other users could read them.
+    """
+    import os
+
+    if path is not None:
+        try:
+            text = open(path, encoding="utf-8").read()
+        except OSError as e:
+            raise ConfigError(f"token_file: cannot read {path} ({e.strerror})") from None
+        token = text.strip().splitlines()[0].strip() if text.strip() else ""
+        if not token:
+            raise ConfigError(f"token_file: {path} is empty")
+        return token
+    return os.environ.get(TOKEN_ENV) or None

@@ -1,0 +1,206 @@
+"""The segmenter over the KServe v2 gRPC protocol (``inference.GRPCInferenceService``).
+
+Same server and port as roadtrace.v1, so Triton clients (``tritonclient.grpc``) work
+unchanged.  One model, ``road_segmentation`` (configurable), version ``1``; its tensors are the
+ONNX graph's: input ``image`` UINT8 [N, H, W, 3], outputs ``probability`` FP32 and ``mask``
+UINT8 [N, H, W].  Like Segment, an input of another H, W is resized in and its outputs come
+back at the input's size.  Tensors arrive in ``raw_input_contents`` or typed ``contents``;
+outputs go back in ``raw_output_contents`` (what Triton does).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import grpc
+import numpy as np
+
+from . import codegen
+from .codec import InputError, TooLarge
+from .config import ServiceConfig
+from .model import Segmenter
+from .rpc import Stats, abort_input, check_deadline
+
+SERVICE_NAME = "inference.GRPCInferenceService"
+VERSION = "1"
+_OUTPUT_TYPES = {"probability": "FP32", "mask": "UINT8"}
+
+
+class UnknownModel(InputError):
+    code = grpc.StatusCode.NOT_FOUND
+
+
+def _server_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("roadtrace")
+    except Exception:
+        return "0"
+
+
+class KServeServicer:
+    """``ready()`` tells ServerReady / ModelReady whether the server still takes work."""
+
+    def __init__(self, model: Segmenter, config: ServiceConfig | None = None,
+                 ready: Callable[[], bool] = lambda: True):
+        self.model = model
+        self.config = config or ServiceConfig()
+        self.name = self.config.kserve_model_name
+        self.ready = ready
+        self.m = codegen.kserve_messages()
+        self.stats = Stats("infers", "rejected")
+
+    # ------------------------------------------------------------------------ health, metadata
+    def ServerLive(self, request, context):
+        return self.m.ServerLiveResponse(live=True)
+
+    def ServerReady(self, request, context):
+        return self.m.ServerReadyResponse(ready=bool(self.ready()))
+
+    def ModelReady(self, request, context):
+        ok = request.name == self.name and request.version in ("", VERSION) and self.ready()
+        return self.m.ModelReadyResponse(ready=bool(ok))
+
+    def ServerMetadata(self, request, context):
+        return self.m.ServerMetadataResponse(name="roadtrace", version=_server_version(), extensions=[])
+
+    def _check_model(self, name: str, version: str, field: str = "name") -> None:
+        if name != self.name:
+            raise UnknownModel(field, f"unknown model {name!r} (this server serves {self.name!r})")
+        if version not in ("", VERSION):
+            raise UnknownModel("version", f"model {name!r} has version {VERSION!r} only, asked for {version!r}")
+
+    def _tensor_meta(self):
+        TM = self.m.ModelMetadataResponse.TensorMetadata
+        meta = self.model.meta
+        inputs = [TM(name="image", datatype="UINT8", shape=list(meta.input_shape))]
+        outputs = [TM(name=n, datatype=t, shape=list(meta.output_shapes[n])) for n, t in _OUTPUT_TYPES.items()]
+        return inputs, outputs
+
+    def ModelMetadata(self, request, context):
+        try:
+            self._check_model(request.name, request.version)
+        except InputError as e:
+            abort_input(context, e)
+        inputs, outputs = self._tensor_meta()
+        return self.m.ModelMetadataResponse(name=self.name, versions=[VERSION], platform="onnxruntime_onnx",
+                                            inputs=inputs, outputs=outputs)
+
+    def ModelConfig(self, request, context):
+        try:
+            self._check_model(request.name, request.version)
+        except InputError as e:
+            abort_input(context, e)
+        meta, m = self.model.meta, self.m
+        uint8, fp32 = 2, 11  # inference.DataType TYPE_UINT8, TYPE_FP32
+        cfg = m.ModelConfig(
+            name=self.name, platform="onnxruntime_onnx", backend="onnxruntime", max_batch_size=0,
+            default_model_filename=Path(meta.path).name,
+            input=[m.ModelInput(name="image", data_type=uint8, format=1, dims=list(meta.input_shape))],
+            output=[
+                m.ModelOutput(name="probability", data_type=fp32, dims=list(meta.output_shapes["probability"])),
+                m.ModelOutput(name="mask", data_type=uint8, dims=list(meta.output_shapes["mask"])),
+            ],
+        )
+        return m.ModelConfigResponse(config=cfg)
+
+    def RepositoryIndex(self, request, context):
+        idx = self.m.RepositoryIndexResponse.ModelIndex(name=self.name, version=VERSION,
+                                                        state="READY" if self.ready() else "UNAVAILABLE")
+        return self.m.RepositoryIndexResponse(models=[idx])
+
+    # ------------------------------------------------------------------------ inference
+    def _decode(self, req) -> np.ndarray:
+        self._check_model(req.model_name, req.model_version, "model_name")
+        if len(req.inputs) != 1 or req.inputs[0].name != "image":
+            names = [i.name for i in req.inputs]
+            raise InputError("inputs", f"expected exactly one input 'image', got {names}")
+        t = req.inputs[0]
+        if t.datatype != "UINT8":
+            raise InputError("inputs[0].datatype", f"input 'image' is UINT8, got {t.datatype!r}")
+        shape = tuple(int(d) for d in t.shape)
+        if len(shape) != 4 or shape[3] != 3 or min(shape) <= 0:
+            raise InputError("inputs[0].shape", f"expected [N, H, W, 3] with positive dims, got {list(shape)}")
+        n, h, w, _ = shape
+        if n > self.config.max_batch_images:
+            raise TooLarge("inputs[0].shape", f"batch of {n} exceeds max_batch_images = {self.config.max_batch_images}")
+        if h * w > self.config.max_image_pixels:
+            raise TooLarge("inputs[0].shape", f"{w}x{h} pixels exceeds max_image_pixels = {self.config.max_image_pixels}")
+        size = n * h * w * 3
+        if req.raw_input_contents:
+            if len(req.raw_input_contents) != len(req.inputs):
+                raise InputError("raw_input_contents", f"{len(req.raw_input_contents)} entries for {len(req.inputs)} inputs")
+            if t.HasField("contents"):
+                raise InputError("inputs[0].contents", "set together with raw_input_contents")
+            data = req.raw_input_contents[0]
+            if len(data) != size:
+                raise InputError("raw_input_contents[0]", f"{len(data)} bytes do not match shape {list(shape)} = {size} bytes")
+            return np.frombuffer(data, np.uint8).reshape(shape)
+        vals = t.contents.uint_contents
+        if len(vals) != size:
+            raise InputError("inputs[0].contents.uint_contents", f"{len(vals)} values do not match shape {list(shape)} = {size}")
+        arr = np.asarray(vals, dtype=np.uint32)
+        if arr.size and arr.max() > 255:
+            raise InputError("inputs[0].contents.uint_contents", "UINT8 values must lie in [0, 255]")
+        return arr.astype(np.uint8).reshape(shape)
+
+    def _infer(self, req, context):
+        batch = self._decode(req)
+        wanted = [o.name for o in req.outputs] or list(_OUTPUT_TYPES)
+        for i, name in enumerate(wanted):
+            if name not in _OUTPUT_TYPES:
+                raise InputError(f"outputs[{i}].name", f"unknown output {name!r} (outputs: probability, mask)")
+        check_deadline(context, "running the model")
+        probs, masks, _ = self.model.segment(list(batch))
+        self.stats.add("infers")
+        tensors = {"probability": np.stack(probs).astype("<f4"), "mask": np.stack(masks).astype(np.uint8)}
+        OT = self.m.ModelInferResponse.InferOutputTensor
+        resp = self.m.ModelInferResponse(model_name=self.name, model_version=VERSION, id=req.id)
+        for name in wanted:
+            a = tensors[name]
+            resp.outputs.append(OT(name=name, datatype=_OUTPUT_TYPES[name], shape=list(a.shape)))
+            resp.raw_output_contents.append(a.tobytes())
+        return resp
+
+    def ModelInfer(self, request, context):
+        try:
+            return self._infer(request, context)
+        except InputError as e:
+            self.stats.add("rejected")
+            abort_input(context, e)
+
+    def ModelStreamInfer(self, request_iterator, context):
+        for req in request_iterator:
+            if not context.is_active():
+                return
+            try:
+                yield self.m.ModelStreamInferResponse(infer_response=self._infer(req, context))
+            except InputError as e:
+                self.stats.add("rejected")
+                yield self.m.ModelStreamInferResponse(error_message=str(e))
+
+
+def add_to_server(servicer: KServeServicer, server: grpc.Server) -> str:
+    """Register every method of the proto's service that the servicer implements."""
+    pool = codegen.kserve_pool()
+    from google.protobuf import message_factory
+
+    handlers = {}
+    for method in codegen.kserve_service_descriptor().methods:
+        fn = getattr(servicer, method.name, None)
+        if fn is None:
+            continue
+        req_cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(method.input_type.full_name))
+        resp_cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(method.output_type.full_name))
+        kinds = {
+            (False, False): grpc.unary_unary_rpc_method_handler,
+            (True, True): grpc.stream_stream_rpc_method_handler,
+            (False, True): grpc.unary_stream_rpc_method_handler,
+            (True, False): grpc.stream_unary_rpc_method_handler,
+        }
+        make = kinds[(method.client_streaming, method.server_streaming)]
+        handlers[method.name] = make(fn, request_deserializer=req_cls.FromString,
+                                     response_serializer=resp_cls.SerializeToString)
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
+    return SERVICE_NAME
