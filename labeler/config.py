@@ -37,6 +37,9 @@ class LabelerConfig:
     # --- 5. occlusion ------------------------------------------------------------------------
     occlusion_filter_pixel_threshold: float = 10.0  # px
     occlusion_policy: str = "stop"  # "stop" (released code) or "discard" (paper text)
+    # Extension (off = the method): points at least this much nearer in planar range than a
+    # wheel point also occlude it, whatever their ring (low beams that pass under a car).
+    occlusion_range_margin: float | None = None
     # --- 7. height label ---------------------------------------------------------------------
     height_label_std: float = 0.1  # sigma_H, m
     max_radial_dist: float = 5.0  # m
@@ -112,6 +115,8 @@ def _validate(cfg: LabelerConfig) -> None:
             raise ConfigError(f"{f.name}: must be >= 0, got {v}")
         if f.name in _CHOICES and v not in _CHOICES[f.name]:
             raise ConfigError(f"{f.name}: must be one of {_CHOICES[f.name]}, got {v!r}")
+    if cfg.occlusion_range_margin is not None and cfg.occlusion_range_margin < 0:
+        raise ConfigError(f"occlusion_range_margin: must be >= 0 or null, got {cfg.occlusion_range_margin}")
     if not 0 < cfg.crf_scale <= 1:
         raise ConfigError(f"crf_scale: must be in (0, 1], got {cfg.crf_scale}")
     if cfg.lidar_fov > 360:

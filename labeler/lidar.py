@@ -1,0 +1,509 @@
+"""Method steps 7-10: height label, gradient label, lidar label per point and per pixel.
+
+Pure functions underneath (arrays in, arrays out, the paper's names); :func:`lidar_labels`
+is the frame-level entry point.  Unknown is NaN everywhere, kept distinct from 0.
+
+Per-pixel interpolation (steps 9-10) is linear inside the triangles of a triangulation of
+the projected points.  Two triangulations are offered:
+
+* ``"rings"`` (default): the ring ladder.  A scan's rings are curves across the image;
+  consecutive labelled rings, each ordered by u, are zipped into a strip of triangles (and
+  the two origin wheel points form the strip below the nearest ring).  It is O(n) after a
+  sort and follows the scan's own structure, so it never bridges non-neighbouring rings.
+* ``"delaunay"``: scipy's Delaunay triangulation; its outline is the convex hull.  It costs
+  tens of milliseconds for the ~10^4 points of a frame, too slow for the per-frame budget;
+  kept for comparison and for points without rings.
+
+Either way the triangles are rasterized here, vectorized (no loop over triangles or
+pixels): each triangle's scanlines (rows, or columns for tall thin triangles), each
+scanline's span of pixel centres, and the label as the triangle's affine function of
+(u, v), which is its barycentric interpolation.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterable
+
+import numpy as np
+
+from .config import LabelerConfig
+from .frame import Frame
+from .trajectory import Trajectory, _Stopwatch
+
+__all__ = [
+    "LidarLabels",
+    "height_label",
+    "gradient_label",
+    "combine_labels",
+    "ring_ladder_triangles",
+    "delaunay_triangles",
+    "rasterize_triangles",
+    "beyond_range_cut",
+    "pixel_label",
+    "point_pixel_label",
+    "lidar_labels",
+]
+
+_TWO_PI = 2.0 * np.pi
+
+
+# --------------------------------------------------------------------------------------
+# 7. height label
+# --------------------------------------------------------------------------------------
+def height_label(
+    z: np.ndarray,
+    rng: np.ndarray,
+    z_c: np.ndarray,
+    rng_c: np.ndarray,
+    height_label_std: float,
+    max_radial_dist: float,
+) -> np.ndarray:
+    """l_h = exp(-H^2 / sigma_H^2), H = max(z - z_c, 0); 0 where |range - range_c| > max.
+
+    All arguments broadcast per point: ``z``, ``rng`` (3-D range) of the point and
+    ``z_c``, ``rng_c`` of its ring's centre.
+    """
+    H = np.maximum(np.asarray(z, float) - z_c, 0.0)
+    l_h = np.exp(-(H * H) / (height_label_std * height_label_std))
+    return np.where(np.abs(np.asarray(rng, float) - rng_c) > max_radial_dist, 0.0, l_h)
+
+
+# --------------------------------------------------------------------------------------
+# 8. gradient label
+# --------------------------------------------------------------------------------------
+def gradient_label(
+    points: np.ndarray,
+    group: np.ndarray,
+    centre: np.ndarray,
+    left: np.ndarray,
+    right: np.ndarray,
+    gradient_label_std: float,
+    threshold: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sum of thresholded gradients G and l_g = exp(-G^2 / sigma_G^2) (method step 8).
+
+    ``points`` (n, 3) of the labelled rings, ``group`` (n,) in [0, R) the ring each point
+    belongs to; ``centre``, ``left``, ``right`` (R, 3) its trajectory points.  Per ring,
+    phi = (atan2(y, x) - atan2(y_c, x_c)) mod 2 pi; the left walk goes out from the centre
+    with increasing phi over phi in [0, pi], the right walk with decreasing phi over
+    (pi, 2 pi).  dz_j is the step into point j from its predecessor on the walk (the centre
+    for the first).  eps = max(0, largest dz between the right and left wheel points) (0
+    with ``threshold=False``); g_j = dz_j if dz_j >= eps else 0; G_i = cumulative g from the
+    centre out to i.  Returns (l_g (n,), eps (R,)).
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    g_idx = np.asarray(group, dtype=np.int64)
+    centre = np.asarray(centre, dtype=np.float64).reshape(-1, 3)
+    R = len(centre)
+    eps = np.zeros(R)
+    if len(pts) == 0:
+        return np.zeros(0), eps
+    az_c = np.arctan2(centre[:, 1], centre[:, 0])
+
+    def rel(p):  # signed azimuth of each ring's point p relative to its centre, [-pi, pi)
+        return (np.arctan2(p[:, 1], p[:, 0]) - az_c + np.pi) % _TWO_PI - np.pi
+
+    phi = (np.arctan2(pts[:, 1], pts[:, 0]) - az_c[g_idx]) % _TWO_PI
+    right_side = phi > np.pi
+    walk = np.where(right_side, _TWO_PI - phi, phi)  # distance along the walk, [0, pi]
+    order = np.argsort(g_idx * 8.0 + right_side * 4.0 + walk, kind="stable")
+    z = pts[order, 2]
+    grp = g_idx[order]
+    run = grp * 2 + right_side[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = run[1:] != run[:-1]
+    z_prev = np.empty_like(z)
+    z_prev[1:] = z[:-1]
+    z_prev[first] = centre[grp[first], 2]
+    dz = z - z_prev
+
+    if threshold:
+        delta = np.where(right_side[order], -walk[order], walk[order])  # signed, (-pi, pi]
+        d_l = rel(np.asarray(left, float).reshape(-1, 3))
+        d_r = rel(np.asarray(right, float).reshape(-1, 3))
+        lo = np.minimum(np.minimum(d_l, d_r), 0.0)
+        hi = np.maximum(np.maximum(d_l, d_r), 0.0)
+        between = (delta >= lo[grp] - 1e-12) & (delta <= hi[grp] + 1e-12)
+        np.maximum.at(eps, grp[between], dz[between])  # eps starts at 0: the clamp
+    g = np.where(dz >= eps[grp], dz, 0.0)
+    cs = np.cumsum(g)
+    start = np.flatnonzero(first)
+    base = np.repeat(cs[start] - g[start], np.diff(np.append(start, len(g))))
+    G = cs - base
+    l_g = np.empty(len(pts))
+    l_g[order] = np.exp(-(G * G) / (gradient_label_std * gradient_label_std))
+    return l_g, eps
+
+
+def combine_labels(labels: Iterable[np.ndarray]) -> np.ndarray:
+    """Mean of the given per-point labels where all are known (NaN otherwise)."""
+    stack = np.stack([np.asarray(a, dtype=np.float64) for a in labels], axis=0)
+    return stack.mean(axis=0)  # NaN propagates: known only where every label is known
+
+
+# --------------------------------------------------------------------------------------
+# 9-10. per pixel
+# --------------------------------------------------------------------------------------
+def ring_ladder_triangles(uv: np.ndarray, ring: np.ndarray) -> np.ndarray:
+    """Triangulate projected points ring by ring: (T, 3) indices into ``uv``.
+
+    Consecutive distinct ring values (ascending) are zipped: both rings' points ordered by
+    u are merged; each step along the merged order advances one ring and makes the triangle
+    (previous point of that ring, the new point, the latest point of the other ring); a
+    leading run before the other ring's first point fans to that first point.  Every
+    consecutive pair of a ring is an edge of one triangle per neighbouring strip.
+    """
+    uv = np.asarray(uv, dtype=np.float64)
+    ring = np.asarray(ring)
+    ok = np.flatnonzero(np.isfinite(uv[:, 0]) & np.isfinite(uv[:, 1]))
+    if len(ok) < 3:
+        return np.zeros((0, 3), dtype=np.int64)
+    levels, rank = np.unique(ring[ok], return_inverse=True)
+    K = len(levels)
+    if K < 2:
+        return np.zeros((0, 3), dtype=np.int64)
+    a_sel = ok[rank < K - 1]
+    b_sel = ok[rank > 0]
+    member = np.concatenate([a_sel, b_sel])
+    pair = np.concatenate([rank[rank < K - 1], rank[rank > 0] - 1])
+    is_b = np.concatenate([np.zeros(len(a_sel), bool), np.ones(len(b_sel), bool)])
+    u = np.clip(uv[member, 0], -1e6, 1e6)
+    order = np.argsort(pair * 4e6 + (u + 2e6), kind="stable")
+    member, pair, is_b = member[order], pair[order], is_b[order]
+    n = len(member)
+    pos = np.arange(n)
+    last_a = np.maximum.accumulate(np.where(~is_b, pos, -1))
+    last_b = np.maximum.accumulate(np.where(is_b, pos, -1))
+    nxt_a = np.minimum.accumulate(np.where(~is_b, pos, n)[::-1])[::-1]
+    nxt_b = np.minimum.accumulate(np.where(is_b, pos, n)[::-1])[::-1]
+    start = np.ones(n, dtype=bool)
+    start[1:] = pair[1:] != pair[:-1]
+    gstart = np.maximum.accumulate(np.where(start, pos, 0))
+    first_a = nxt_a[gstart]
+    first_b = nxt_b[gstart]
+
+    i = pos[~start]  # every step after a strip's first element
+    prev_same = np.where(is_b[i], last_b[i - 1], last_a[i - 1])
+    other_last = np.where(is_b[i], last_a[i - 1], last_b[i - 1])
+    other_first = np.where(is_b[i], first_a[i], first_b[i])
+    same_ok = (prev_same >= 0) & (prev_same >= gstart[i])
+    other = np.where((other_last >= 0) & (other_last >= gstart[i]), other_last, other_first)
+    other_ok = (other < n) & (pair[np.minimum(other, n - 1)] == pair[i])
+    use = same_ok & other_ok
+    tri = np.stack([prev_same[use], i[use], other[use]], axis=1)
+    return member[tri]
+
+
+def delaunay_triangles(uv: np.ndarray) -> np.ndarray:
+    """Delaunay triangulation of the finite projected points: (T, 3) indices into ``uv``."""
+    from scipy.spatial import Delaunay, QhullError
+
+    uv = np.asarray(uv, dtype=np.float64)
+    ok = np.flatnonzero(np.isfinite(uv[:, 0]) & np.isfinite(uv[:, 1]))
+    if len(ok) < 3:
+        return np.zeros((0, 3), dtype=np.int64)
+    try:
+        tri = Delaunay(uv[ok]).simplices
+    except QhullError:  # all points collinear or coincident
+        return np.zeros((0, 3), dtype=np.int64)
+    return ok[tri]
+
+
+def _spans(x0, x1, x2, y0, y1, y2, ax, ay, c0, n_lines: int, n_along: int):
+    """Scanline spans of triangles given as 1-D vertex arrays (x along the scanline, y the
+    scanline coordinate) whose value is c0 + ax * x + ay * y.
+
+    Scanlines are the integers y in [0, n_lines); spans are clipped to [0, n_along).
+    Returns per span: line y, first index xl, pixel count, value at xl, slope along x.
+    """
+    # sort each triangle's vertices by y (a three-element sorting network)
+    for (xa, ya, xb, yb) in ((0, 0, 1, 1), (1, 1, 2, 2), (0, 0, 1, 1)):
+        X, Y = [x0, x1, x2], [y0, y1, y2]
+        m = Y[yb] < Y[ya]
+        X[xa], X[xb] = np.where(m, X[xb], X[xa]), np.where(m, X[xa], X[xb])
+        Y[ya], Y[yb] = np.where(m, Y[yb], Y[ya]), np.where(m, Y[ya], Y[yb])
+        x0, x1, x2 = X
+        y0, y1, y2 = Y
+    y_lo = np.maximum(np.ceil(y0), 0).astype(np.int64)
+    y_hi = np.minimum(np.floor(y2), n_lines - 1).astype(np.int64)
+    nrow = np.maximum(y_hi - y_lo + 1, 0)
+
+    def line(xa, ya, xb, yb):  # x = A + s * y along an edge (s = 0 for a flat edge)
+        dy = yb - ya
+        s = np.where(dy != 0, (xb - xa) / np.where(dy != 0, dy, 1.0), 0.0)
+        return xa - s * ya, s
+
+    A02, s02 = line(x0, y0, x2, y2)
+    A01, s01 = line(x0, y0, x1, y1)
+    A12, s12 = line(x1, y1, x2, y2)
+    t1 = np.where(y2 == y1, np.inf, y1)  # short edge 0-1 below this y, 1-2 from it on
+    tr = np.repeat(np.arange(len(x0)), nrow)
+    yi = np.arange(len(tr)) - np.repeat(np.cumsum(nrow) - nrow - y_lo, nrow)
+    y = yi.astype(np.float64)
+    xa = A02[tr] + s02[tr] * y
+    upper = y < t1[tr]
+    xb = np.where(upper, A01[tr] + s01[tr] * y, A12[tr] + s12[tr] * y)
+    lo = np.minimum(xa, xb)
+    lo -= 1e-9
+    np.ceil(lo, out=lo)
+    np.maximum(xb, xa, out=xb)
+    xb += 1e-9
+    np.floor(xb, out=xb)
+    np.minimum(xb, n_along - 1, out=xb)
+    np.maximum(lo, 0, out=lo)
+    xl = lo.astype(np.int64)
+    cnt = xb.astype(np.int64) - xl + 1
+    np.maximum(cnt, 0, out=cnt)
+    ax_t = ax[tr]
+    start_val = c0[tr] + ay[tr] * y + ax_t * lo
+    return yi, xl, cnt, start_val, ax_t
+
+
+_ARANGE = np.arange(0, dtype=np.int32)
+
+
+def _arange32(n: int) -> np.ndarray:
+    """A read-only view of 0..n-1 (int32) from a cached buffer (no allocation per call)."""
+    global _ARANGE
+    if len(_ARANGE) < n:
+        _ARANGE = np.arange(max(n, 2 * len(_ARANGE)), dtype=np.int32)
+        _ARANGE.flags.writeable = False
+    return _ARANGE[:n]
+
+
+def rasterize_triangles(
+    uv: np.ndarray, values: np.ndarray, triangles: np.ndarray, shape: tuple[int, int]
+) -> np.ndarray:
+    """Linear (barycentric) interpolation of ``values`` inside ``triangles``, per pixel.
+
+    Pixel (row y, column x) has its centre at (u, v) = (x, y); a pixel centre inside or on
+    a triangle takes the triangle's affine interpolant (the barycentric combination of its
+    vertex values).  Each triangle is scanned along rows or along columns, whichever gives
+    it fewer spans (the ring ladder's near strips are tall and thin, its far strips flat
+    and wide).  Returns (H, W) float32, NaN where no triangle covers the pixel centre.
+    """
+    H, W = int(shape[0]), int(shape[1])
+    out = np.full(H * W, np.nan, dtype=np.float32)
+    tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    if len(tri) == 0:
+        return out.reshape(H, W)
+    uv = np.asarray(uv, dtype=np.float64)
+    vals = np.asarray(values, dtype=np.float64)
+    i0, i1, i2 = tri[:, 0], tri[:, 1], tri[:, 2]
+    u0, u1, u2 = uv[i0, 0], uv[i1, 0], uv[i2, 0]
+    v0, v1, v2 = uv[i0, 1], uv[i1, 1], uv[i2, 1]
+    f0, f1, f2 = vals[i0], vals[i1], vals[i2]
+    umin, umax = np.minimum(np.minimum(u0, u1), u2), np.maximum(np.maximum(u0, u1), u2)
+    vmin, vmax = np.minimum(np.minimum(v0, v1), v2), np.maximum(np.maximum(v0, v1), v2)
+    det = (u1 - u0) * (v2 - v0) - (u2 - u0) * (v1 - v0)
+    # scanlines crossing each triangle along rows / along columns (pixel centres inside its box)
+    rows = np.minimum(np.floor(vmax), H - 1) - np.maximum(np.ceil(vmin), 0)
+    cols = np.minimum(np.floor(umax), W - 1) - np.maximum(np.ceil(umin), 0)
+    ok = (np.abs(det) > 1e-9) & (rows >= 0) & (cols >= 0) & np.isfinite(f0 + f1 + f2)
+    # the interpolant on each triangle: f = c0 + a * u + b * v
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = ((f1 - f0) * (v2 - v0) - (f2 - f0) * (v1 - v0)) / det
+        b = ((u1 - u0) * (f2 - f0) - (u2 - u0) * (f1 - f0)) / det
+    c0 = f0 - a * u0 - b * v0
+    by_cols = cols < rows  # per triangle: scanlines across its shorter extent
+    for along_cols in (False, True):
+        sel = np.flatnonzero(ok & (by_cols == along_cols))
+        if len(sel) == 0:
+            continue
+        U = (u0[sel], u1[sel], u2[sel])
+        V = (v0[sel], v1[sel], v2[sel])
+        if along_cols:  # scanlines are columns: u is the line coordinate, v runs along it
+            line_i, xl, cnt, start, slope = _spans(*V, *U, b[sel], a[sel], c0[sel], W, H)
+            base, step = xl * W + line_i, W
+        else:
+            line_i, xl, cnt, start, slope = _spans(*U, *V, a[sel], b[sel], c0[sel], H, W)
+            base, step = line_i * W + xl, 1
+        nz = cnt > 0
+        cnt, base, start, slope = cnt[nz], base[nz], start[nz], slope[nz]
+        if len(cnt) == 0:
+            continue
+        offs = np.cumsum(cnt) - cnt
+        # per pixel: k = index within its span; value start + slope * k; index base + step * k
+        k = np.repeat(offs.astype(np.int32), cnt)
+        np.subtract(_arange32(len(k)), k, out=k)
+        val = np.repeat(slope.astype(np.float32), cnt)
+        np.multiply(val, k, out=val, casting="unsafe")
+        val += np.repeat(start.astype(np.float32), cnt)
+        idx = np.repeat(base.astype(np.int32), cnt)
+        if step != 1:
+            k *= np.int32(step)
+        idx += k
+        out[idx] = val
+    return out.reshape(H, W)
+
+
+def beyond_range_cut(label: np.ndarray, sure: float = 0.999) -> np.ndarray:
+    """Unknown (NaN) above the highest row holding a value >= ``sure`` (the farthest sure
+    road); everything unknown when no row holds one.  Returns a new array."""
+    out = np.array(label, dtype=np.float32, copy=True)
+    rows = np.flatnonzero((out >= sure).any(axis=1))
+    top = rows[0] if len(rows) else out.shape[0]
+    out[:top] = np.nan
+    return out
+
+
+def pixel_label(
+    uv: np.ndarray,
+    values: np.ndarray,
+    shape: tuple[int, int],
+    ring: np.ndarray | None = None,
+    method: str = "rings",
+    sure: float = 0.999,
+) -> np.ndarray:
+    """Per-pixel label from per-point ``values`` at pixels ``uv`` (method steps 9-10).
+
+    Points with NaN ``uv`` (behind the camera) or NaN ``values`` (unknown) take no part.
+    ``method="rings"`` needs ``ring`` (n,) (any ordered level per point, e.g. the scan ring,
+    with -1 for the origin wheel points); ``"delaunay"`` ignores it.  Linear inside the
+    triangles, NaN outside them, and NaN above the farthest sure row (``sure``).
+    Returns (H, W) float32.
+    """
+    uv = np.asarray(uv, dtype=np.float64)
+    vals = np.asarray(values, dtype=np.float64)
+    if uv.ndim != 2 or uv.shape[1] != 2:
+        raise ValueError(f"uv: expected (n, 2) pixel coordinates, got {uv.shape}")
+    if vals.shape != (len(uv),):
+        raise ValueError(f"values: expected shape ({len(uv)},) to match uv, got {vals.shape}")
+    if len(shape) != 2 or min(shape) <= 0:
+        raise ValueError(f"shape: expected (H, W) with positive sizes, got {shape}")
+    use = np.flatnonzero(np.isfinite(vals) & np.isfinite(uv[:, 0]) & np.isfinite(uv[:, 1]))
+    if method == "rings":
+        if ring is None:
+            raise ValueError("ring: required by method='rings' (or use method='delaunay')")
+        ring = np.asarray(ring)
+        if ring.shape != (len(uv),):
+            raise ValueError(f"ring: expected shape ({len(uv)},) to match uv, got {ring.shape}")
+        tri = ring_ladder_triangles(uv[use], ring[use])
+    elif method == "delaunay":
+        tri = delaunay_triangles(uv[use])
+    else:
+        raise ValueError(f"method: must be 'rings' or 'delaunay', got {method!r}")
+    label = rasterize_triangles(uv[use], vals[use], tri, shape)
+    return beyond_range_cut(label, sure)
+
+
+def point_pixel_label(
+    traj: Trajectory,
+    values: np.ndarray,
+    ring: np.ndarray,
+    shape: tuple[int, int],
+    K: np.ndarray,
+    extrinsics: np.ndarray,
+    method: str = "rings",
+) -> np.ndarray:
+    """Pixel label of any per-point label (aligned with the scan: the lidar label, or
+    l_h / l_g alone for an ablation): adds the two origin wheel points with label 1.
+    Unknown everywhere for an empty trajectory."""
+    from .geometry import project_points
+
+    if traj.empty:
+        return np.full(shape, np.nan, dtype=np.float32)
+    vals = np.asarray(values, dtype=np.float64)
+    if vals.shape != (len(traj.uv),):
+        raise ValueError(f"values: expected shape ({len(traj.uv)},) aligned with the scan, got {vals.shape}")
+    known = np.flatnonzero(np.isfinite(vals) & np.isfinite(traj.uv[:, 0]))
+    o_uv, _ = project_points(np.stack([traj.origin_left, traj.origin_right]), K, extrinsics)
+    uv = np.concatenate([traj.uv[known], o_uv])
+    v = np.concatenate([vals[known], [1.0, 1.0]])
+    r = np.concatenate([np.asarray(ring)[known].astype(np.int64), [-1, -1]])
+    return pixel_label(uv, v, shape, ring=r, method=method)
+
+
+# --------------------------------------------------------------------------------------
+# frame level
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LidarLabels:
+    """Steps 7-10 of one frame.  Per-point arrays are aligned with ``frame.scan.points``;
+    NaN = unknown (outside the field of view, a dropped point, or a ring not kept)."""
+
+    height: np.ndarray  # (N,) l_h
+    gradient: np.ndarray  # (N,) l_g
+    lidar: np.ndarray  # (N,) l_lidar: mean of the chosen components
+    eps: np.ndarray  # (R,) adaptive gradient threshold per kept ring (traj.ring order)
+    pixel: np.ndarray  # (H, W) float32 pixel lidar label, NaN = unknown
+    fov: np.ndarray  # (N,) bool, finite and inside lidar_fov
+    components: tuple[str, ...]
+    n_nonfinite: int
+
+    @property
+    def known(self) -> np.ndarray:
+        """(H, W) bool: where the pixel label is known."""
+        return np.isfinite(self.pixel)
+
+
+_COMPONENTS = ("height", "gradient")
+
+
+def lidar_labels(
+    frame: Frame,
+    traj: Trajectory,
+    cfg: LabelerConfig,
+    components: Iterable[str] = _COMPONENTS,
+    method: str = "rings",
+    timings: dict | None = None,
+) -> LidarLabels:
+    """Method steps 7-10 for a frame whose trajectory is ``traj`` (from fit_trajectory).
+
+    ``components`` picks what the lidar label averages: ("height", "gradient") is the
+    paper's l_lidar; one of them alone gives the H-only / G-only ablation.  ``method``: the
+    triangulation of steps 9-10 ("rings" or "delaunay").  ``timings``: a dict that receives
+    seconds per stage, for benchmarks.
+    """
+    sw = _Stopwatch(timings)
+    comps = tuple(components)
+    bad = [c for c in comps if c not in _COMPONENTS]
+    if not comps or bad:
+        raise ValueError(f"components: expected a non-empty subset of {_COMPONENTS}, got {comps}")
+    if not isinstance(traj, Trajectory):
+        raise TypeError(f"traj: expected labeler.trajectory.Trajectory, got {type(traj).__name__}")
+    pts = frame.scan.points
+    n = len(pts)
+    if len(traj.fov) != n:
+        raise ValueError(f"traj: made for a scan of {len(traj.fov)} points, frame has {n}")
+    shape = (frame.height, frame.width)
+    l_h = np.full(n, np.nan)
+    l_g = np.full(n, np.nan)
+    eps = np.zeros(len(traj.ring))
+    if not traj.empty:
+        # labelled points: in the field of view, on a kept ring
+        ring_pos = np.full(frame.scan.n_rings, -1, dtype=np.int64)
+        ring_pos[traj.ring] = np.arange(len(traj.ring))
+        sel = np.flatnonzero(traj.fov)
+        grp = ring_pos[frame.scan.ring[sel]]
+        sel, grp = sel[grp >= 0], grp[grp >= 0]
+        p = pts[sel]
+        c = traj.center
+        sw.lap("7-8 select")
+        if "height" in comps:
+            l_h[sel] = height_label(
+                p[:, 2], np.linalg.norm(p, axis=1), c[grp, 2], np.linalg.norm(c, axis=1)[grp],
+                cfg.height_label_std, cfg.max_radial_dist,
+            )
+        sw.lap("7 height")
+        if "gradient" in comps:
+            l_g[sel], eps = gradient_label(
+                p, grp, c, traj.left, traj.right, cfg.gradient_label_std, cfg.gradient_threshold
+            )
+        sw.lap("8 gradient")
+    chosen = [{"height": l_h, "gradient": l_g}[k] for k in comps]
+    l_lidar = combine_labels(chosen)
+    pixel = point_pixel_label(
+        traj, l_lidar, frame.scan.ring, shape, frame.calib.K, frame.calib.extrinsics, method
+    )
+    sw.lap("9-10 pixel")
+    return LidarLabels(
+        height=l_h,
+        gradient=l_g,
+        lidar=l_lidar,
+        eps=eps,
+        pixel=pixel,
+        fov=traj.fov,
+        components=comps,
+        n_nonfinite=traj.n_nonfinite,
+    )
