@@ -1,0 +1,144 @@
+"""``roadtrace ablation SRC --out DIR``: the paper's Table 1 on a sequence with ground truth.
+
+Every cue is computed once per frame (trajectory, l_h, l_g with and without the adaptive
+threshold, l_cam with its prototype memory), then each row fuses its subset:
+
+C, H, G (no threshold), G, H+G, C+H, C+G, C+H+G, C+H+G+CRF — and H+G+CRF, the lidar-only
+label with the same refinement, which the camera cue has to beat to earn its place.
+Rows without CRF threshold the fused label at 0.5; unknown pixels count as background.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .config import LabelerConfig
+from .crf import binary_label, threshold_label
+from .fusion import fuse_labels
+from .lidar import lidar_labels, point_pixel_label
+from .metrics import Confusion, confusion
+from .trajectory import fit_trajectory
+
+ROWS = (
+    ("C", ("C",), False),
+    ("H", ("H",), False),
+    ("G without threshold", ("Gn",), False),
+    ("G", ("G",), False),
+    ("H+G", ("HG",), False),
+    ("C+H", ("C", "H"), False),
+    ("C+G", ("C", "G"), False),
+    ("C+H+G", ("C", "HG"), False),
+    ("H+G+CRF", ("HG",), True),
+    ("C+H+G+CRF", ("C", "HG"), True),
+)
+
+
+def frame_cues(frame, cfg: LabelerConfig, camera, feats=None) -> dict[str, np.ndarray]:
+    """Pixel labels of every cue for one frame: C, H, G, Gn (no threshold), HG."""
+    traj = fit_trajectory(frame, cfg)
+    shape = (frame.height, frame.width)
+    K, ext = frame.calib.K, frame.calib.extrinsics
+    ll = lidar_labels(frame, traj, cfg, components=("height", "gradient"))
+    ll_n = lidar_labels(frame, traj, cfg.replace(gradient_threshold=False), components=("gradient",))
+    ring = frame.scan.ring
+    cues = {
+        "HG": ll.pixel,
+        "H": point_pixel_label(traj, ll.height, ring, shape, K, ext),
+        "G": point_pixel_label(traj, ll.gradient, ring, shape, K, ext),
+        "Gn": ll_n.pixel,
+    }
+    if camera is not None:
+        if feats is None:
+            feats = camera.backbone.features(frame.image[None])[0]
+        cues["C"] = camera.label_from_features(feats, traj.mask, shape).label
+    return cues
+
+
+def row_mask(image, cues: dict, parts: tuple[str, ...], crf: bool, cfg: LabelerConfig) -> np.ndarray:
+    soft = fuse_labels([cues[p] for p in parts], unknown=0.0)
+    return binary_label(image, soft, cfg, crf=True) if crf else threshold_label(soft)
+
+
+def run_ablation(seq, cfg: LabelerConfig | None = None, backbone=None, rows=ROWS,
+                 progress: bool = True, batch: int = 4) -> dict:
+    """Confusion counts summed over frames with ground truth, and the scores, per row."""
+    from .camera.label import CameraLabeler
+
+    cfg = cfg or seq.config
+    need_cam = any("C" in parts for _, parts, _ in rows)
+    camera = CameraLabeler(backbone, cfg, scoring=cfg.camera_scoring) if need_cam else None
+    counts = {name: Confusion(0, 0, 0) for name, _, _ in rows}
+    n = 0
+    bar = _bar(len(seq), progress)
+    t0 = time.perf_counter()
+    idx = list(range(len(seq)))
+    for start in range(0, len(idx), batch):
+        frames = [seq[i] for i in idx[start:start + batch]]
+        feats = camera.backbone.features(np.stack([f.image for f in frames])) if camera else [None] * len(frames)
+        for frame, f in zip(frames, feats):
+            cues = frame_cues(frame, cfg, camera, f)
+            bar.update(1)
+            if frame.gt_mask is None:
+                continue
+            n += 1
+            for name, parts, crf in rows:
+                counts[name] = counts[name] + confusion(row_mask(frame.image, cues, parts, crf, cfg), frame.gt_mask)
+    bar.close()
+    table = {name: dict(c.scores(), tp=c.tp, fp=c.fp, fn=c.fn) for name, c in counts.items()}
+    return {"sequence": seq.name, "frames": n, "seconds": time.perf_counter() - t0, "rows": table}
+
+
+def format_table(result: dict) -> str:
+    lines = [f"{'configuration':<22} {'IoU':>6} {'PRE':>6} {'REC':>6} {'F1':>6}"]
+    for name, s in result["rows"].items():
+        lines.append(f"{name:<22} " + " ".join(f"{100 * s[k]:6.1f}" for k in ("iou", "precision", "recall", "f1")))
+    return "\n".join(lines)
+
+
+def _bar(total: int, enabled: bool):
+    from .runner import _progress
+
+    return _progress(total, 0, enabled)
+
+
+# ------------------------------------------------------------------------------- CLI
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("src", help="native sequence directory, or winter-layout ROOT with --seq")
+    p.add_argument("--seq", help="sequence name under a winter ROOT")
+    p.add_argument("--out", required=True, help="directory for ablation.json and ablation.txt")
+    p.add_argument("--params", help="params file (authors' parameter names)")
+    p.add_argument("--features", help="camera backbone name")
+    p.add_argument("--quiet", action="store_true")
+
+
+def run(args) -> int:
+    from .config import ConfigError, from_mapping, read_params
+    from .layouts import LayoutError, atomic, open_sequence
+
+    try:
+        overrides = read_params(args.params) if args.params else {}
+        if args.features:
+            overrides["features"] = args.features
+        from_mapping(overrides)
+        seq = open_sequence(args.src, args.seq, overrides)
+        if not any(seq.frame_names):
+            raise LayoutError(f"{args.src}: no frames")
+        result = run_ablation(seq, progress=not args.quiet)
+    except (ConfigError, LayoutError, FileNotFoundError) as e:
+        print(f"roadtrace ablation: {e}", file=sys.stderr)
+        return 2
+    if result["frames"] == 0:
+        print(f"roadtrace ablation: {args.src}: no frame has ground truth", file=sys.stderr)
+        return 2
+    text = format_table(result)
+    out = Path(args.out)
+    atomic.write_json(out / "ablation.json", dict(result, params=seq.config.to_dict()))
+    atomic.write_text(out / "ablation.txt", text + "\n")
+    print(f"{seq.name}: {result['frames']} frames")
+    print(text)
+    return 0

@@ -1,0 +1,189 @@
+"""The autolabeler: Frame -> FrameLabels, every intermediate kept (method steps 1-13).
+
+``Autolabeler`` carries the camera prototype from frame to frame (step 11), so frames of one
+sequence go through it in order; ``reset()`` between sequences, ``warm_up(seq, i)`` before
+starting in the middle of one (what a resumed or parallel run does).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Iterable, Sequence as _Seq
+
+import numpy as np
+
+from .camera.prototype import min_feats_for_grid, trajectory_patches
+from .config import LabelerConfig
+from .crf import binary_label
+from .fusion import fuse_labels
+from .geometry import project_points
+from .lidar import LidarLabels, lidar_labels
+from .trajectory import Trajectory, fit_trajectory
+
+COMPONENTS = ("camera", "height", "gradient")
+
+
+class PipelineError(ValueError):
+    """Bad pipeline settings; the message names the setting."""
+
+
+@dataclass
+class FrameLabels:
+    """The labels of one frame and what they were made from."""
+
+    mask: np.ndarray  # (H, W) bool final road mask
+    soft: np.ndarray  # (H, W) float32 fused label in [0, 1]
+    lidar: np.ndarray | None  # (H, W) float32 pixel lidar label, NaN = unknown
+    camera: np.ndarray | None  # (H, W) float32 camera label, NaN = unknown
+    trajectory: Trajectory
+    point_labels: LidarLabels | None
+    prototype_source: str  # "current" | "memory" | "none" | "off"
+    timings: dict = field(default_factory=dict)  # seconds per stage
+
+    @property
+    def n_trajectory_rings(self) -> int:
+        return len(self.trajectory.ring)
+
+    # what the overlays draw ----------------------------------------------------------
+    @property
+    def trajectory_polygon_uv(self) -> np.ndarray | None:
+        return self._uv(self.trajectory.polygon)
+
+    @property
+    def wheel_uv(self) -> list[np.ndarray] | None:
+        t = self.trajectory
+        if t.empty:
+            return None
+        return [self._uv(np.vstack([t.origin_left, t.left])), self._uv(np.vstack([t.origin_right, t.right]))]
+
+    @property
+    def points_uv(self) -> np.ndarray | None:
+        return self.trajectory.uv[self.trajectory.fov]
+
+    @property
+    def points_label(self) -> np.ndarray | None:
+        if self.point_labels is None:
+            return np.full(int(self.trajectory.fov.sum()), np.nan)
+        return self.point_labels.lidar[self.trajectory.fov]
+
+    def _uv(self, pts: np.ndarray) -> np.ndarray | None:
+        if pts is None or len(pts) == 0:
+            return None
+        uv, _ = project_points(pts, self._K, self._ext)
+        return uv
+
+    _K: np.ndarray = field(default=None, repr=False)
+    _ext: np.ndarray = field(default=None, repr=False)
+
+
+def check_components(components: Iterable[str]) -> tuple[str, ...]:
+    comps = tuple(components)
+    bad = [c for c in comps if c not in COMPONENTS]
+    if not comps or bad:
+        raise PipelineError(f"components: expected a non-empty subset of {COMPONENTS}, got {comps}")
+    return tuple(c for c in COMPONENTS if c in comps)
+
+
+class Autolabeler:
+    """Label frames of a sequence in order.
+
+    ``components``: the cues fused (paper: all three). ``crf``: refine with the dense CRF
+    (else l > 0.5). ``backbone``: a ready camera backbone to share (default: built from
+    ``config.features`` on first use).
+    """
+
+    def __init__(self, config: LabelerConfig | None = None, components: Iterable[str] = COMPONENTS,
+                 crf: bool = True, backbone=None):
+        self.config = config or LabelerConfig()
+        self.components = check_components(components)
+        self.lidar_components = tuple(c for c in self.components if c != "camera")
+        self.crf = bool(crf)
+        self.camera = None
+        if "camera" in self.components:
+            from .camera.label import CameraLabeler
+
+            self.camera = CameraLabeler(backbone, self.config, scoring=self.config.camera_scoring)
+
+    # ---------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the camera prototype: a new sequence starts."""
+        if self.camera is not None:
+            self.camera.reset()
+
+    def warm_up(self, seq, index: int, max_back: int = 50) -> bool:
+        """Load the prototype memory a sequential run would have had before frame ``index``.
+
+        Walks back from ``index - 1`` to the nearest frame with enough trajectory patches and
+        takes its prototype.  Returns whether one was found.
+        """
+        if self.camera is None or index <= 0:
+            return False
+        cam = self.camera
+        for j in range(index - 1, max(-1, index - 1 - max_back), -1):
+            frame = seq[j]
+            traj = fit_trajectory(frame, self.config)
+            if traj.empty:
+                continue
+            grid = cam.backbone.grid_shape(frame.height, frame.width)
+            n = int(trajectory_patches(traj.mask, grid, cam.min_patch_fraction).sum())
+            if n >= min_feats_for_grid(self.config.min_refrence_feats, grid, cam.min_feats_rule):
+                feats = cam.backbone.features(frame.image[None])[0]
+                cam.label_from_features(feats, traj.mask, (frame.height, frame.width))
+                return True
+        return False
+
+    # ---------------------------------------------------------------------------------
+    def label(self, frame) -> FrameLabels:
+        return self.label_batch([frame])[0]
+
+    def label_batch(self, frames: _Seq) -> list[FrameLabels]:
+        """Frames of one sequence, in order; the backbone sees them as one batch."""
+        frames = list(frames)
+        if not frames:
+            return []
+        timings = [dict() for _ in frames]
+        trajs = []
+        for f, t in zip(frames, timings):
+            t0 = time.perf_counter()
+            trajs.append(fit_trajectory(f, self.config))
+            t["trajectory"] = time.perf_counter() - t0
+        feats = None
+        if self.camera is not None:
+            t0 = time.perf_counter()
+            shapes = {f.image.shape for f in frames}
+            if len(shapes) == 1:
+                feats = self.camera.backbone.features(np.stack([f.image for f in frames]))
+            else:  # mixed sizes: one at a time
+                feats = [self.camera.backbone.features(f.image[None])[0] for f in frames]
+            dt = (time.perf_counter() - t0) / len(frames)
+            for t in timings:
+                t["backbone"] = dt
+        out = []
+        for k, (frame, traj, t) in enumerate(zip(frames, trajs, timings)):
+            out.append(self._finish(frame, traj, None if feats is None else feats[k], t))
+        return out
+
+    def _finish(self, frame, traj: Trajectory, feats, t: dict) -> FrameLabels:
+        cfg = self.config
+        t0 = time.perf_counter()
+        ll = None
+        l_lidar = None
+        if self.lidar_components:
+            ll = lidar_labels(frame, traj, cfg, components=self.lidar_components)
+            l_lidar = ll.pixel
+        t["lidar"] = time.perf_counter() - t0
+        l_cam, source = None, "off"
+        if self.camera is not None:
+            t0 = time.perf_counter()
+            cl = self.camera.label_from_features(feats, traj.mask, (frame.height, frame.width))
+            l_cam, source = cl.label, cl.source
+            t["camera"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        soft = fuse_labels([l_lidar, l_cam], unknown=0.0)
+        t["fusion"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        mask = binary_label(frame.image, soft, cfg, crf=self.crf)
+        t["crf" if self.crf else "threshold"] = time.perf_counter() - t0
+        return FrameLabels(mask=mask, soft=soft, lidar=l_lidar, camera=l_cam, trajectory=traj,
+                           point_labels=ll, prototype_source=source, timings=t,
+                           _K=frame.calib.K, _ext=frame.calib.extrinsics)

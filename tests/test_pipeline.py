@@ -1,0 +1,81 @@
+"""The Autolabeler on whole frames: cues, fusion, CRF, prototype memory, hard cases."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from labeler.frame import PoseStream
+from labeler.layouts import open_sequence
+from labeler.metrics import confusion
+from labeler.pipeline import Autolabeler, PipelineError
+
+
+@pytest.fixture(scope="module")
+def seq(small_suburb):
+    return open_sequence(small_suburb)
+
+
+def test_labels_every_intermediate(seq):
+    lab = Autolabeler(seq.config)
+    f = seq[0]
+    out = lab.label(f)
+    H, W = f.height, f.width
+    assert out.mask.shape == out.soft.shape == out.lidar.shape == out.camera.shape == (H, W)
+    assert out.mask.dtype == bool and 0 <= out.soft.min() and out.soft.max() <= 1
+    assert out.n_trajectory_rings > 5 and out.prototype_source == "current"
+    assert np.isnan(out.lidar).any() and np.isfinite(out.lidar).any()  # unknown kept apart
+    # the trajectory region is road in the final mask and in the ground truth
+    traj = out.trajectory.mask
+    assert out.mask[traj].mean() > 0.95 and f.gt_mask[traj].mean() > 0.95
+    for k in ("trajectory", "backbone", "lidar", "camera", "fusion", "crf"):
+        assert out.timings[k] >= 0
+
+
+def test_components_and_no_crf(seq):
+    f = seq[1]
+    lidar_only = Autolabeler(seq.config, components=("height", "gradient"), crf=False).label(f)
+    assert lidar_only.camera is None and lidar_only.prototype_source == "off"
+    np.testing.assert_array_equal(lidar_only.mask, np.nan_to_num(lidar_only.lidar, nan=0) > 0.5)
+    cam_only = Autolabeler(seq.config, components=("camera",), crf=False).label(f)
+    assert cam_only.lidar is None and cam_only.point_labels is None
+    with pytest.raises(PipelineError, match="components"):
+        Autolabeler(seq.config, components=("camera", "sonar"))
+
+
+def test_frame_without_trajectory_uses_the_remembered_prototype(seq):
+    lab = Autolabeler(seq.config)
+    lab.label(seq[0])
+    f = seq[1]
+    # a heading off by 180 degrees: the future path lies behind the vehicle, out of view
+    far = PoseStream(f.poses.lat, f.poses.lon, (f.poses.azimuth + 180.0) % 360.0)
+    lost = dataclasses.replace(f, poses=far)
+    out = lab.label(lost)
+    assert out.n_trajectory_rings == 0 and not out.trajectory.mask.any()
+    assert np.isnan(out.lidar).all()
+    assert out.prototype_source == "memory"  # the camera still labels from frame 0's prototype
+    c = confusion(out.mask, f.gt_mask)
+    assert c.tp > 0.3 * f.gt_mask.sum()
+    # with no prototype at all: nothing is known, nothing is called road, no crash
+    fresh = Autolabeler(seq.config).label(lost)
+    assert fresh.prototype_source == "none" and not fresh.mask.any()
+
+
+def test_warm_up_reproduces_a_sequential_run(seq):
+    lab = Autolabeler(seq.config)
+    sequential = [lab.label(f) for f in seq]
+    lab.reset()
+    assert lab.warm_up(seq, 3)
+    resumed = lab.label(seq[3])
+    np.testing.assert_array_equal(resumed.soft, sequential[3].soft)
+    np.testing.assert_array_equal(resumed.mask, sequential[3].mask)
+
+
+def test_batch_equals_one_by_one(seq):
+    frames = [seq[i] for i in range(3)]
+    a = Autolabeler(seq.config).label_batch(frames)
+    lab = Autolabeler(seq.config)
+    b = [lab.label(f) for f in frames]
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x.soft, y.soft, atol=1e-4)
