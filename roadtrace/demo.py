@@ -1,0 +1,211 @@
+"""``roadtrace demo --out DIR``: the main job end to end, on data it generates.
+
+1. synthesize a countryside and a suburb sequence (training) and one held-out sequence of each;
+2. autolabel the training sequences (labels, soft labels, overlays);
+3. the ablation table (paper Table 1) on them, against their ground truth;
+4. train a small embedded segmenter on the autolabels alone;
+5. export it to a verified ONNX file;
+6. start the segment service, stream the held-out frames through it with the client;
+7. the predictor's IoU on the held-out frames against ground truth, and its latency; stop.
+
+Every step is the real command (``roadtrace synth``, ``autolabel``, ``ablation``, ``train``,
+``export-onnx``, ``serve segment``), run as a subprocess so its progress shows; every output
+lands under DIR.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+SCENES = {  # name -> (scene, seed); seeds not used for tuning anything
+    "countryside": ("countryside", 501),
+    "suburb": ("suburb", 502),
+    "heldout-countryside": ("countryside", 601),
+    "heldout-suburb": ("suburb", 602),
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="demo-out", help="folder for every output (default demo-out)")
+    p.add_argument("--frames", type=int, default=16, help="frames per training sequence (default 16)")
+    p.add_argument("--heldout-frames", type=int, default=6, help="frames per held-out sequence (default 6)")
+    p.add_argument("--every", type=float, default=6.0, help="metres between frames (default 6)")
+    p.add_argument("--arch", default="lraspp_mobilenet_v3_large", help="segmenter to train")
+    p.add_argument("--epochs", type=int, default=12)
+    p.add_argument("--height", type=int, default=200, help="training/inference height (default 200)")
+    p.add_argument("--width", type=int, default=612, help="training/inference width (default 612)")
+    p.add_argument("--workers", type=int, default=1, help="autolabel worker processes")
+    p.add_argument("--small", action="store_true", help="a tiny run (smaller images, fewer frames) for smoke tests")
+
+
+def _step(n: int, text: str) -> None:
+    print(f"\n=== [{n}/7] {text}", flush=True)
+
+
+def _run(cmd: list[str], log: Path | None = None) -> str:
+    """Run a roadtrace command; its progress goes to the terminal; returns its stdout."""
+    full = [sys.executable, "-m", "roadtrace.cli", *cmd]
+    print("$ roadtrace " + " ".join(cmd), flush=True)
+    r = subprocess.run(full, stdout=subprocess.PIPE, text=True, env=_env())
+    if log is not None:
+        log.write_text(r.stdout)
+    if r.returncode != 0:
+        sys.stdout.write(r.stdout)
+        raise SystemExit(f"demo: `roadtrace {cmd[0]}` failed with exit code {r.returncode}")
+    return r.stdout
+
+
+def _env() -> dict:
+    env = dict(os.environ)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_ready(target: str, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    import grpc
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    deadline = time.time() + timeout
+    with grpc.insecure_channel(target) as ch:
+        stub = health_pb2_grpc.HealthStub(ch)
+        while time.time() < deadline:
+            if proc.poll() is not None:
+                raise SystemExit(f"demo: the segment service exited with code {proc.returncode}")
+            try:
+                if stub.Check(health_pb2.HealthCheckRequest(service=""), timeout=1).status == 1:
+                    return
+            except grpc.RpcError:
+                time.sleep(0.3)
+    raise SystemExit("demo: the segment service did not become ready in time")
+
+
+def _stream_heldout(target: str, seqs: list[Path], out: Path) -> dict:
+    """Stream held-out frames through SegmentStream; unary Segment for latency."""
+    import numpy as np
+
+    from labeler.layouts import atomic, open_sequence
+    from labeler.metrics import Confusion, confusion
+    from service.client import SegmentClient
+
+    total = Confusion(0, 0, 0)
+    lat = []
+    n = 0
+    with SegmentClient(target, timeout=30) as c:
+        for sd in seqs:
+            seq = open_sequence(sd)
+            frames = list(seq)
+            pngs = [atomic.encode_png(f.image) for f in frames]
+            t0 = time.perf_counter()
+            results = list(c.segment_stream(pngs, ids=[f.name for f in frames]))
+            stream_s = time.perf_counter() - t0
+            for f, res in zip(frames, results):
+                if res.error:
+                    raise SystemExit(f"demo: frame {f.name}: {res.error}")
+                atomic.write_bytes(out / seq.name / f"{f.name}.png", res.response.mask.data)
+                mask = atomic.read_mask(out / seq.name / f"{f.name}.png")
+                total = total + confusion(mask, f.gt_mask)
+                n += 1
+            for png in pngs:  # request-response latency, one frame at a time
+                t0 = time.perf_counter()
+                c.segment(png)
+                lat.append(1000 * (time.perf_counter() - t0))
+            print(f"  {seq.name}: {len(frames)} frames streamed in {stream_s:.2f} s", flush=True)
+    lat = np.asarray(lat)
+    return {"frames": n, **total.scores(), "latency_ms_p50": float(np.percentile(lat, 50)),
+            "latency_ms_p99": float(np.percentile(lat, 99))}
+
+
+def run(args) -> int:
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.time()
+    frames, held, every = args.frames, args.heldout_frames, args.every
+    size = ["--width", "1224", "--height", "400"]
+    train_hw = ["--height", str(args.height), "--width", str(args.width)]
+    epochs = args.epochs
+    if args.small:
+        frames, held, epochs = 4, 2, 2
+        size = ["--width", "408", "--height", "136"]
+        train_hw = ["--height", "96", "--width", "288"]
+    data, labels = out / "data", out / "labels"
+
+    _step(1, "synthesize winter sequences")
+    for name, (scene, seed) in SCENES.items():
+        n = held if name.startswith("heldout") else frames
+        if not (data / name / "sequence.json").is_file():
+            _run(["synth", str(data / name), "--scene", scene, "--frames", str(n), "--seed", str(seed),
+                  "--every", str(every), "--name", name, *size])
+    train_names = [n for n in SCENES if not n.startswith("heldout")]
+
+    _step(2, "autolabel the training sequences (no human labels)")
+    for name in train_names:
+        _run(["autolabel", str(data / name), "--out", str(labels / name), "--workers", str(args.workers)])
+
+    _step(3, "ablation (paper Table 1) against the synthetic ground truth")
+    tables = {}
+    for name in train_names:
+        print(_run(["ablation", str(data / name), "--out", str(out / "ablation" / name), "--quiet"]), flush=True)
+        tables[name] = json.loads((out / "ablation" / name / "ablation.json").read_text())
+    for name in train_names:
+        _run(["evaluate", str(labels / name), str(data / name), "--json", str(out / "ablation" / f"{name}-autolabel.json")])
+
+    _step(4, f"train {args.arch} on the autolabels ({epochs} epochs)")
+    run_dir = out / "run"
+    if not (run_dir / "best.pt").is_file():
+        _run(["train", "--data", *[str(labels / n) for n in train_names], "--out", str(run_dir),
+              "--arch", args.arch, "--epochs", str(epochs), "--batch-size", "8", *train_hw,
+              "--precise-bn", "4"], log=out / "train.log")
+    print((out / "train.log").read_text()[-600:] if (out / "train.log").is_file() else "", flush=True)
+
+    _step(5, "export to ONNX (verified against torch)")
+    model = out / "model.onnx"
+    _run(["export-onnx", str(run_dir / "best.pt"), "--out", str(model),
+          "--verify-data", str(data / "heldout-suburb")], log=out / "export.json")
+
+    _step(6, "start the segment service and stream the held-out frames through it")
+    port = _free_port()
+    target = f"127.0.0.1:{port}"
+    log = open(out / "service.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "roadtrace.cli", "serve", "segment", "--model", str(model),
+                             "--port", str(port)], stdout=log, stderr=subprocess.STDOUT, env=_env())
+    try:
+        _wait_ready(target, proc)
+        print(f"  service ready on {target}", flush=True)
+        result = _stream_heldout(target, [data / n for n in SCENES if n.startswith("heldout")], out / "stream")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        log.close()
+
+    _step(7, "results")
+    summary = {
+        "autolabel_iou": {n: json.loads((out / "ablation" / f"{n}-autolabel.json").read_text())["iou"] for n in train_names},
+        "ablation": {n: {row: round(v["iou"], 4) for row, v in t["rows"].items()} for n, t in tables.items()},
+        "predictor_heldout": result,
+        "service_stopped_cleanly": proc.returncode == 0,
+        "minutes": round((time.time() - t_start) / 60, 2),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    for n, v in summary["autolabel_iou"].items():
+        print(f"autolabel IoU on {n}: {100 * v:.1f}")
+    print(f"predictor ({args.arch}, trained on autolabels only) on {result['frames']} held-out frames: "
+          f"IoU {100 * result['iou']:.1f}  PRE {100 * result['precision']:.1f}  REC {100 * result['recall']:.1f}")
+    print(f"service latency per frame: p50 {result['latency_ms_p50']:.1f} ms, p99 {result['latency_ms_p99']:.1f} ms")
+    print(f"everything is in {out} (overlays: {labels}/*/overlays/); {summary['minutes']} min")
+    return 0 if summary["service_stopped_cleanly"] else 1
