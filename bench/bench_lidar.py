@@ -128,6 +128,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-sim", action="store_true")
     ap.add_argument("--malloc-tuned", action="store_true",
                     help="rerun with glibc keeping freed memory (see the module docstring)")
+    ap.add_argument("--json", dest="json_file", help="also write the figures as JSON")
     args = ap.parse_args(argv)
     if args.malloc_tuned and os.environ.get("MALLOC_TRIM_THRESHOLD_") is None:
         env = dict(os.environ, MALLOC_MMAP_THRESHOLD_="268435456",
@@ -148,14 +149,22 @@ def main(argv=None) -> int:
     alloc = "glibc tuned to keep freed memory" if args.malloc_tuned else "default allocator"
     print(f"lidar labeler, steps 1-10, one thread, {alloc}, median (min) of {args.repeat} runs, "
           f"target {TARGET_MS:g} ms")
+    results = {}
     for fr in frames:
         stages, total, info = bench_frame(fr, cfg, args.repeat)
+        results[fr.name] = {"stages_ms": stages, "total_ms": total[0], "min_ms": total[1],
+                            "target_ms": TARGET_MS, "ratio_to_target": total[0] / TARGET_MS, **info}
         desc = ", ".join(f"{k} {v}" for k, v in info.items())
         print(f"\n{fr.name} ({fr.width}x{fr.height}; {desc})")
         for k in sorted(stages, key=lambda s: (int(s.split()[0].split("-")[0]), s)):
             print(f"  {k:<16s} {stages[k]:7.2f} ms")
         med, best = total
         print(f"  {'total':<16s} {med:7.2f} ms ({best:.2f})   = {med / TARGET_MS:.2f} x target")
+    if args.json_file:
+        import json
+
+        with open(args.json_file, "w") as f:
+            json.dump({"bench": "lidar", "threads": 1, "frames": results}, f, indent=2)
     return 0
 
 
