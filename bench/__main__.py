@@ -64,8 +64,8 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
     cam = results.get("camera")
     if cam:
         for k, v in _flat(cam).items():
-            if k.endswith("_ms") and "backbone" in k:
-                out.append((f"backbone forward {k[:-3]}", f"{v:.0f} ms", ""))
+            if k.startswith("backbone_") and k.endswith("_ms"):
+                out.append((f"backbone forward {k[9:-3]}", f"{v:.0f} ms", ""))
     pred = results.get("predictor")
     if pred:
         for r in pred["results"]:
