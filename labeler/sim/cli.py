@@ -1,0 +1,63 @@
+"""``roadtrace synth OUT``: write a synthetic winter sequence (native layout) with ground truth."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("out", metavar="OUT", help="output directory (a native sequence)")
+    parser.add_argument("--scene", choices=("countryside", "suburb"), default="countryside")
+    parser.add_argument("--frames", type=int, default=20, help="number of frames (default 20)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed: same seed, same bytes")
+    parser.add_argument("--every", type=float, default=10.0,
+                        help="metres driven between frames (default 10, like the paper's test split)")
+    parser.add_argument("--width", type=int, default=1224, help="image width in pixels (default 1224)")
+    parser.add_argument("--height", type=int, default=400, help="image height in pixels (default 400)")
+    parser.add_argument("--name", default=None, help="sequence name (default SCENE-SEED)")
+    parser.add_argument("--weather", choices=("overcast", "sunny", "snowfall"), default=None,
+                        help="lighting (default: drawn from the seed)")
+    parser.add_argument("--surface", choices=("snowy", "mixed", "slushy"), default=None,
+                        help="road surface (default: drawn from the seed)")
+    parser.add_argument("--two-lane", dest="two_lane", choices=("yes", "no"), default=None,
+                        help="force a two-lane or a single-lane road (default: drawn from the seed)")
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def run(args: argparse.Namespace) -> int:
+    from .scene import Synthesizer
+    from .world import SceneConfig
+
+    if args.frames < 1:
+        print("synth: --frames must be >= 1", file=sys.stderr)
+        return 2
+    overrides = {}
+    if args.weather:
+        overrides["weather"] = args.weather
+    if args.surface:
+        overrides["surface"] = args.surface
+    if args.two_lane:
+        overrides["two_lane"] = args.two_lane == "yes"
+    try:
+        cfg = SceneConfig.for_scene(args.scene, **overrides)
+        syn = Synthesizer(args.scene, frames=args.frames, seed=args.seed, every=args.every,
+                          width=args.width, height=args.height, config=cfg)
+    except ValueError as e:
+        print(f"synth: {e}", file=sys.stderr)
+        return 2
+    t0 = time.time()
+
+    def progress(i: int) -> None:
+        if not args.quiet:
+            el = time.time() - t0
+            print(f"\rsynth: frame {i + 1}/{args.frames}  ({el / (i + 1):.1f} s/frame)", end="",
+                  file=sys.stderr, flush=True)
+
+    out = syn.write(args.out, name=args.name, progress=progress)
+    if not args.quiet:
+        d = syn.describe()
+        print(f"\nsynth: wrote {out} ({args.frames} frames, {d['poses']} poses at 20 Hz; "
+              f"{d['scene']}, {'two' if d['two_lane'] else 'one'}-lane, {d['surface']} road, "
+              f"{d['weather']})", file=sys.stderr)
+    return 0

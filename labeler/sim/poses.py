@@ -1,0 +1,142 @@
+"""The ego vehicle's drive along the road and the GNSS/INS stream it records.
+
+Vehicle geometry (the lidar frame is the body frame: x forward, y left, z up):
+
+* the lidar is ``LIDAR_HEIGHT`` (2.1 m) above the ground point it drives over, so the
+  front-axle centre (2 m ahead) is at (2, 0, -2.1) on flat ground: LabelerConfig's defaults;
+* the GNSS antenna is at ``ANTENNA`` in the lidar frame, on the vehicle's centre line, so
+  the future antenna positions trace the ground path of the vehicle's centre line;
+* ``GNSS2LIDAR`` maps the GNSS vehicle frame (x right, y forward) to the lidar frame:
+  x_l = y' + ANTENNA_x, y_l = -x' + ANTENNA_y.
+
+Azimuths are referenced to UTM *grid* north (what method.md step 1 assumes when it rotates
+UTM offsets by the azimuth); a true-north INS azimuth differs from it by the meridian
+convergence (about -1.9 degrees at 24.8 E in zone 35).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..frame import PoseStream
+from ..geometry import latlon_to_utm, utm_to_latlon
+from .noise import Smooth1D, Streams
+from .world import MI, World
+
+GNSS_RATE = 20.0  # Hz
+LIDAR_HEIGHT = 2.1  # m above ground
+ANTENNA = np.array([-0.6, 0.0, 0.05])  # antenna position in the lidar frame, m
+GNSS2LIDAR = np.array(
+    [[0.0, 1.0, 0.0, ANTENNA[0]], [-1.0, 0.0, 0.0, ANTENNA[1]], [0.0, 0.0, 1.0, ANTENNA[2]], [0, 0, 0, 1.0]]
+)
+ORIGIN_LATLON = (60.18, 24.83)  # Espoo, Finland
+
+
+def rot_x(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def rot_y(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def rot_z(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def body_rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
+    """World <- body rotation; pitch > 0 nose up, roll > 0 left side up."""
+    return rot_z(yaw) @ rot_y(-pitch) @ rot_x(roll)
+
+
+def ar1(rng: np.random.Generator, n: int, sigma: float, tau_samples: float) -> np.ndarray:
+    """A smooth stationary noise (first-order autoregressive) of standard deviation ``sigma``."""
+    from scipy.signal import lfilter
+
+    a = np.exp(-1.0 / max(tau_samples, 1e-9))
+    x0 = rng.normal(0.0, sigma)
+    e = rng.normal(0.0, sigma * np.sqrt(1 - a * a), n)
+    return lfilter([1.0], [1.0, -a], e, zi=[a * x0])[0]
+
+
+def azimuth_from_yaw(yaw: np.ndarray) -> np.ndarray:
+    """Degrees clockwise from (grid) north, from a heading in radians counter-clockwise from east."""
+    return np.mod(90.0 - np.rad2deg(yaw), 360.0)
+
+
+@dataclass
+class Drive:
+    """Per pose sample: true vehicle state, the recorded (noisy) pose stream, frame indices."""
+
+    t: np.ndarray  # s
+    s: np.ndarray  # centreline arc length of the lidar's ground point
+    d: np.ndarray  # lateral offset of the vehicle's centre line
+    ground: np.ndarray  # (M, 3) world ground point under the lidar (the vehicle's centre line)
+    lidar_pos: np.ndarray  # (M, 3) world
+    R_wl: np.ndarray  # (M, 3, 3) world <- lidar
+    antenna: np.ndarray  # (M, 3) true antenna position, world
+    poses: PoseStream  # recorded lat, lon, azimuth (noisy)
+    frame_ids: np.ndarray  # (F,) pose index of each frame
+    origin_en: tuple[float, float]  # UTM easting/northing of world (0, 0)
+
+
+def drive(world: World, frames: int, every: float, seed: int, s_first: float, tail: float = 125.0) -> Drive:
+    """Drive the ego lane from ``s_first - 20`` to ``tail`` metres past the last frame."""
+    streams = Streams(seed, 2)
+    rng = streams("main")
+    dt = 1.0 / GNSS_RATE
+    sub = world.cfg.scene == "suburb"
+    v0 = rng.uniform(8.0, 11.0) if sub else rng.uniform(11.0, 15.0)
+    s_end = s_first + (frames - 1) * every + tail
+    if s_end > world.length - 1:
+        raise ValueError(f"frames/every: drive to {s_end:.0f} m exceeds the world length {world.length:.0f} m")
+    s0 = s_first - 20.0
+    n_max = int(np.ceil((s_end - s0) / (0.75 * v0) / dt)) + 10
+    speed = v0 * (1.0 + 0.12 * Smooth1D(streams("speed"), n_max * dt, 8.0)(np.arange(n_max) * dt))
+    s = s0 + np.concatenate([[0.0], np.cumsum(speed[:-1] * dt)])
+    n = int(np.searchsorted(s, s_end)) + 1
+    s = s[:n]
+    t = np.arange(n) * dt
+    # lateral position: lane centre plus a slow wander (right-hand traffic)
+    wander = Smooth1D(streams("wander"), world.length, 25.0)
+
+    def lateral(x):
+        return np.interp(x, world.st, world.lane_center_r) + 0.15 * wander(x)
+
+    d = lateral(s)
+    # plan-view path and heading, from a fine resampling of the path (a fixed 0.1 m lattice)
+    sf = 0.1 * np.arange(np.floor((s0 - 5.0) / 0.1), np.ceil((s_end + 5.0) / 0.1))
+    pf = world.sd_to_xy(sf, lateral(sf))
+    yf = np.unwrap(np.arctan2(np.gradient(pf[:, 1]), np.gradient(pf[:, 0])))
+    xy = world.sd_to_xy(s, d)
+    yaw = np.interp(s, sf, yf)
+    # ground under the vehicle: the smooth road (crown and grade, no roughness)
+    zc = np.interp(s, world.st, world.mid[MI["zc"]])
+    cf = np.interp(s, world.st, world.mid[MI["cf"]])
+    # the body rests on its wheels (tracks 1.7 m apart): height and roll from the road under them
+    z_left = zc - cf * np.abs(d + 0.85)
+    z_right = zc - cf * np.abs(d - 0.85)
+    z_ground = 0.5 * (z_left + z_right)
+    grade = (np.interp(s + 1.5, world.st, world.mid[MI["zc"]]) - np.interp(s - 1.5, world.st, world.mid[MI["zc"]])) / 3.0
+    pitch = np.arctan(grade) + ar1(streams("pitch"), n, np.deg2rad(0.08), 0.5 * GNSS_RATE)
+    roll = np.arctan((z_left - z_right) / 1.7) + ar1(streams("roll"), n, np.deg2rad(0.08), 0.5 * GNSS_RATE)
+    R = np.stack([body_rotation(a, b, c) for a, b, c in zip(yaw, pitch, roll)])
+    ground = np.column_stack([xy, z_ground])
+    lidar = ground + R @ np.array([0.0, 0.0, LIDAR_HEIGHT])
+    antenna = lidar + R @ ANTENNA
+    # recorded stream: a few cm of smooth position noise, ~0.15 degree of heading noise
+    e0, n0 = latlon_to_utm(np.array([ORIGIN_LATLON[0]]), np.array([ORIGIN_LATLON[1]]))
+    off = rng.uniform(-1500.0, 1500.0, 2)
+    oe, on = float(e0[0] + off[0]), float(n0[0] + off[1])
+    ne = ar1(streams("east"), n, 0.03, 2.0 * GNSS_RATE)
+    nn = ar1(streams("north"), n, 0.03, 2.0 * GNSS_RATE)
+    na = ar1(streams("heading"), n, 0.15, 3.0 * GNSS_RATE)
+    lat, lon = utm_to_latlon(oe + antenna[:, 0] + ne, on + antenna[:, 1] + nn, *ORIGIN_LATLON)
+    az = np.mod(azimuth_from_yaw(yaw) + na, 360.0)
+    targets = s_first + every * np.arange(frames)
+    frame_ids = np.searchsorted(s, targets)
+    return Drive(t, s, d, ground, lidar, R, antenna, PoseStream(lat, lon, az), frame_ids, (oe, on))
