@@ -6,6 +6,9 @@ threshold, l_cam with its prototype memory), then each row fuses its subset:
 C, H, G (no threshold), G, H+G, C+H, C+G, C+H+G, C+H+G+CRF — and H+G+CRF, the lidar-only
 label with the same refinement, which the camera cue has to beat to earn its place.
 Rows without CRF threshold the fused label at 0.5; unknown pixels count as background.
+Rows with C fuse exactly as ``roadtrace autolabel`` does (``fuse_lidar_camera`` with the
+config's ``fusion_mode``), and the camera learns from the H+G lidar label in every row, as the
+pipeline's camera does, so C+H+G (+CRF) is the autolabel's own output.
 """
 from __future__ import annotations
 
@@ -19,7 +22,7 @@ import numpy as np
 
 from .config import LabelerConfig
 from .crf import binary_label, threshold_label
-from .fusion import fuse_labels
+from .fusion import fuse_lidar_camera
 from .lidar import lidar_labels, point_pixel_label
 from .metrics import Confusion, confusion
 from .trajectory import fit_trajectory
@@ -55,12 +58,24 @@ def frame_cues(frame, cfg: LabelerConfig, camera, feats=None) -> dict[str, np.nd
     if camera is not None:
         if feats is None:
             feats = camera.backbone.features(frame.image[None])[0]
-        cues["C"] = camera.label_from_features(feats, traj.mask, shape).label
+        lidar = ll.pixel if camera.needs_lidar else None
+        cues["C"] = camera.label_from_features(feats, traj.mask, shape, lidar=lidar).label
     return cues
 
 
+def row_soft(cues: dict, parts: tuple[str, ...], cfg: LabelerConfig) -> np.ndarray:
+    """The fused label of one row: at most one lidar cue (H, G, Gn or HG) and/or C, fused as
+    the pipeline fuses its lidar and camera labels."""
+    lidar = [p for p in parts if p != "C"]
+    if len(lidar) > 1:
+        raise ValueError(f"parts: at most one lidar cue per row, got {parts}")
+    l_lidar = cues[lidar[0]] if lidar else None
+    l_cam = cues["C"] if "C" in parts else None
+    return fuse_lidar_camera(l_lidar, l_cam, unknown=0.0, mode=cfg.fusion_mode)
+
+
 def row_mask(image, cues: dict, parts: tuple[str, ...], crf: bool, cfg: LabelerConfig) -> np.ndarray:
-    soft = fuse_labels([cues[p] for p in parts], unknown=0.0)
+    soft = row_soft(cues, parts, cfg)
     return binary_label(image, soft, cfg, crf=True) if crf else threshold_label(soft)
 
 
@@ -71,7 +86,7 @@ def run_ablation(seq, cfg: LabelerConfig | None = None, backbone=None, rows=ROWS
 
     cfg = cfg or seq.config
     need_cam = any("C" in parts for _, parts, _ in rows)
-    camera = CameraLabeler(backbone, cfg, scoring=cfg.camera_scoring) if need_cam else None
+    camera = CameraLabeler(backbone, cfg) if need_cam else None
     counts = {name: Confusion(0, 0, 0) for name, _, _ in rows}
     n = 0
     bar = _bar(len(seq), progress)

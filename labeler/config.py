@@ -53,7 +53,24 @@ class LabelerConfig:
     features_checkpoint: str | None = None  # local weights file (dinov2: required)
     features_device: str = "auto"  # auto | cpu | cuda | cuda:N
     features_batch_size: int = 4
-    camera_scoring: str = "prototype"  # "prototype" (paper) | "kmeans" | "knn"
+    # efficientnet-lite0 only (docs/camera-tuning.md): stages concatenated on one grid of
+    # output stride features_stride, each L2-normalised; input normalisation "tf" ((x - 127)
+    # / 128, what the TF-trained Lite weights expect) or "imagenet" (mean/std).  The old
+    # default (the paper-like setup) was stage4 + stage6, imagenet.
+    features_layers: tuple[str, ...] = ("stage3", "stage4", "stage5")
+    features_stride: int = 8
+    features_normalization: str = "tf"
+    # "discriminant" (default): per-frame ridge regression, trajectory + confident lidar road
+    # vs confident lidar background + top rows (labeler.camera.discriminant);
+    # "prototype" (paper): cosine to the mean trajectory feature; "kmeans" | "knn".
+    camera_scoring: str = "discriminant"
+    camera_negatives: str = "lidar+top"  # "lidar+top" | "lidar" | "top" (discriminant)
+    camera_positive_threshold: float = 0.97  # l_lidar >= this: a positive patch
+    camera_negative_threshold: float = 0.2  # l_lidar <= this: a negative patch
+    camera_negative_top_rows: float = 0.15  # share of the patch rows, from the top, negative
+    camera_ridge: float = 0.01  # ridge penalty, relative to the mean feature variance
+    # --- 12. fusion --------------------------------------------------------------------------
+    fusion_mode: str = "mean"  # "mean" (paper) | "confidence" (lidar weighs |2 l - 1|)
     # --- 13. dense CRF -----------------------------------------------------------------------
     crf: bool = True
     crf_iterations: int = 10
@@ -92,16 +109,21 @@ _POSITIVE = {
     "gradient_label_std", "camera_label_std", "crf_gaussian_sxy", "crf_bilateral_sxy",
     "crf_bilateral_srgb", "features_batch_size",
 }
+_UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold"}
 _NON_NEGATIVE = {
     "height_filter_threshold", "distance_filter_threshold", "occlusion_filter_pixel_threshold",
     "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",
-    "crop_start",
+    "crop_start", "camera_ridge",
 }
 _CHOICES = {
     "occlusion_policy": ("stop", "discard"),
     "crf_mode": ("full", "fast"),
-    "camera_scoring": ("prototype", "kmeans", "knn"),
+    "camera_scoring": ("discriminant", "prototype", "kmeans", "knn"),
+    "camera_negatives": ("lidar+top", "lidar", "top"),
+    "features_normalization": ("tf", "imagenet"),
+    "fusion_mode": ("mean", "confidence"),
 }
+FEATURE_STRIDES = (2, 4, 8, 16, 32)
 
 
 def _validate(cfg: LabelerConfig) -> None:
@@ -115,6 +137,9 @@ def _validate(cfg: LabelerConfig) -> None:
             raise ConfigError(f"{f.name}: must be >= 0, got {v}")
         if f.name in _CHOICES and v not in _CHOICES[f.name]:
             raise ConfigError(f"{f.name}: must be one of {_CHOICES[f.name]}, got {v!r}")
+        if f.name in _UNIT_INTERVAL and not 0 <= v <= 1:
+            raise ConfigError(f"{f.name}: must be in [0, 1], got {v}")
+    _validate_camera(cfg)
     if cfg.occlusion_range_margin is not None and cfg.occlusion_range_margin < 0:
         raise ConfigError(f"occlusion_range_margin: must be >= 0 or null, got {cfg.occlusion_range_margin}")
     if not 0 < cfg.crf_scale <= 1:
@@ -127,9 +152,39 @@ def _validate(cfg: LabelerConfig) -> None:
         )
 
 
+def _validate_camera(cfg: LabelerConfig) -> None:
+    layers = cfg.features_layers
+    if (not isinstance(layers, tuple) or not layers
+            or not all(isinstance(x, str) and x for x in layers)):
+        raise ConfigError(f"features_layers: expected a non-empty list of stage names, got {layers!r}")
+    if len(set(layers)) != len(layers):
+        raise ConfigError(f"features_layers: a stage is named twice in {list(layers)}")
+    if cfg.features == "efficientnet-lite0":
+        from labeler.camera.efficientnet import STAGE_NAMES
+
+        bad = [x for x in layers if x not in STAGE_NAMES]
+        if bad:
+            raise ConfigError(f"features_layers: unknown stage {bad[0]!r} (known: {', '.join(STAGE_NAMES)})")
+    if cfg.features_stride not in FEATURE_STRIDES:
+        raise ConfigError(f"features_stride: must be one of {FEATURE_STRIDES}, got {cfg.features_stride}")
+    if not 0 <= cfg.camera_negative_top_rows < 1:
+        raise ConfigError(f"camera_negative_top_rows: must be in [0, 1), got {cfg.camera_negative_top_rows}")
+    if cfg.camera_negative_threshold >= cfg.camera_positive_threshold:
+        raise ConfigError(
+            f"camera_negative_threshold: must be below camera_positive_threshold "
+            f"({cfg.camera_positive_threshold}), got {cfg.camera_negative_threshold}"
+        )
+
+
 def _coerce(name: str, annotation: str, value: Any) -> Any:
     """Check a params-file value against the field's declared type; return the typed value."""
     ann = annotation.replace(" ", "")
+    if ann.startswith("tuple[str"):
+        if isinstance(value, str):  # "stage3+stage4" or "stage3,stage4"
+            value = [p.strip() for p in value.replace(",", "+").split("+") if p.strip()]
+        if not isinstance(value, (list, tuple)) or not all(isinstance(x, str) for x in value):
+            raise ConfigError(f"{name}: expected a list of names, got {value!r}")
+        return tuple(value)
     if ann.startswith("tuple[float"):
         if (
             not isinstance(value, (list, tuple))

@@ -6,6 +6,13 @@ takes any list of (H, W) pixel labels and returns, per pixel, the mean over the 
 there.  Where none is known the rule is ``unknown`` (default 0.0: no evidence of road is
 background, which is what thresholding and the CRF need; pass ``np.nan`` to keep it unknown).
 
+``fusion_mode`` (config) chooses how a lidar and a camera label meet where both are known:
+``"mean"`` (the paper, the default) or ``"confidence"``: a weighted mean in which the lidar
+weighs |2 l_lidar - 1| (0 at 0.5, 1 at 0 or 1) and the camera a constant
+``CONFIDENCE_CAMERA_WEIGHT`` (0.5), so a sure lidar label dominates and an unsure one defers
+to the camera.  On the tuning seeds the two gave the same C+H+G+CRF IoU within 0.3 points
+(docs/camera-tuning.md), so the paper's mean stays the default.
+
 How the components combine (the pipeline's job; this module gives the pieces):
 * H, G, H+G are lidar-only: their per-point labels (H+G: mean(l_h, l_g) per point, step 9)
   are interpolated to one lidar pixel label (step 10), which is the only input here;
@@ -20,6 +27,8 @@ import numpy as np
 
 COMPONENT_LETTERS = {"C": "camera", "H": "height", "G": "gradient"}
 COMPONENTS = ("camera", "height", "gradient")
+FUSION_MODES = ("mean", "confidence")
+CONFIDENCE_CAMERA_WEIGHT = 0.5
 
 
 class FusionError(ValueError):
@@ -49,10 +58,35 @@ def fuse_labels(labels: Sequence[np.ndarray | None], unknown: float = 0.0) -> np
     return np.where(n > 0, fused, np.float32(unknown)).astype(np.float32)
 
 
-def fuse_lidar_camera(l_lidar: np.ndarray | None, l_cam: np.ndarray | None,
+def confidence_fusion(l_lidar: np.ndarray, l_cam: np.ndarray,
+                      camera_weight: float = CONFIDENCE_CAMERA_WEIGHT,
                       unknown: float = 0.0) -> np.ndarray:
-    """The paper's rule: mean where both are known, either one alone where only it is."""
-    return fuse_labels([l_lidar, l_cam], unknown=unknown)
+    """Where both are known: (w l_lidar + c l_cam) / (w + c), w = |2 l_lidar - 1|, c =
+    ``camera_weight``; either one alone where only it is known; ``unknown`` where neither."""
+    if not camera_weight > 0:
+        raise FusionError(f"camera_weight: must be > 0, got {camera_weight}")
+    ll = np.asarray(l_lidar, np.float32)
+    lc = np.asarray(l_cam, np.float32)
+    if ll.ndim != 2 or ll.shape != lc.shape:
+        raise FusionError(f"labels: expected two (H, W) labels of one shape, got {ll.shape} and {lc.shape}")
+    kl, kc = np.isfinite(ll), np.isfinite(lc)
+    l0, c0 = np.where(kl, ll, 0.5), np.where(kc, lc, 0.5)
+    wl = np.abs(2.0 * l0 - 1.0)
+    both = (wl * l0 + np.float32(camera_weight) * c0) / (wl + np.float32(camera_weight))
+    out = np.where(kl & kc, both, np.where(kl, l0, np.where(kc, c0, np.float32(unknown))))
+    return out.astype(np.float32)
+
+
+def fuse_lidar_camera(l_lidar: np.ndarray | None, l_cam: np.ndarray | None,
+                      unknown: float = 0.0, mode: str = "mean") -> np.ndarray:
+    """Step 12 by ``mode``: ``"mean"`` (the paper: mean where both are known, either one
+    alone where only it is) or ``"confidence"`` (``confidence_fusion``).  A ``None`` label
+    (a component that is off or produced nothing) leaves the other alone."""
+    if mode not in FUSION_MODES:
+        raise FusionError(f"fusion_mode: must be one of {FUSION_MODES}, got {mode!r}")
+    if mode == "mean" or l_lidar is None or l_cam is None:
+        return fuse_labels([l_lidar, l_cam], unknown=unknown)
+    return confidence_fusion(l_lidar, l_cam, unknown=unknown)
 
 
 def parse_components(spec: str | Iterable[str]) -> tuple[str, ...]:

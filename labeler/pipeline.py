@@ -12,10 +12,9 @@ from typing import Iterable, Sequence as _Seq
 
 import numpy as np
 
-from .camera.prototype import min_feats_for_grid, trajectory_patches
 from .config import LabelerConfig
 from .crf import binary_label
-from .fusion import fuse_labels
+from .fusion import fuse_lidar_camera
 from .geometry import project_points
 from .lidar import LidarLabels, lidar_labels
 from .trajectory import Trajectory, fit_trajectory
@@ -102,7 +101,7 @@ class Autolabeler:
         if "camera" in self.components:
             from .camera.label import CameraLabeler
 
-            self.camera = CameraLabeler(backbone, self.config, scoring=self.config.camera_scoring)
+            self.camera = CameraLabeler(backbone, self.config)  # scoring etc. from the config
 
     # ---------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -125,12 +124,22 @@ class Autolabeler:
             if traj.empty:
                 continue
             grid = cam.backbone.grid_shape(frame.height, frame.width)
-            n = int(trajectory_patches(traj.mask, grid, cam.min_patch_fraction).sum())
-            if n >= min_feats_for_grid(self.config.min_refrence_feats, grid, cam.min_feats_rule):
+            lidar = self._camera_lidar(frame, traj, None)
+            if cam.enough_reference(traj.mask, grid, lidar):
                 feats = cam.backbone.features(frame.image[None])[0]
-                cam.label_from_features(feats, traj.mask, (frame.height, frame.width))
+                cam.label_from_features(feats, traj.mask, (frame.height, frame.width), lidar=lidar)
                 return True
         return False
+
+    def _camera_lidar(self, frame, traj: Trajectory, ll: LidarLabels | None) -> np.ndarray | None:
+        """The lidar pixel label the camera learns from: always the H+G label (method step
+        10), whatever lidar cues are fused, so the camera cue is the same in every
+        combination (and in the ablation); reuses ``ll`` when it is that label."""
+        if self.camera is None or not self.camera.needs_lidar:
+            return None
+        if ll is not None and tuple(ll.components) == ("height", "gradient"):
+            return ll.pixel
+        return lidar_labels(frame, traj, self.config, components=("height", "gradient")).pixel
 
     # ---------------------------------------------------------------------------------
     def label(self, frame) -> FrameLabels:
@@ -175,11 +184,13 @@ class Autolabeler:
         l_cam, source = None, "off"
         if self.camera is not None:
             t0 = time.perf_counter()
-            cl = self.camera.label_from_features(feats, traj.mask, (frame.height, frame.width))
+            lidar = self._camera_lidar(frame, traj, ll)
+            cl = self.camera.label_from_features(feats, traj.mask, (frame.height, frame.width),
+                                                 lidar=lidar)
             l_cam, source = cl.label, cl.source
             t["camera"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        soft = fuse_labels([l_lidar, l_cam], unknown=0.0)
+        soft = fuse_lidar_camera(l_lidar, l_cam, unknown=0.0, mode=cfg.fusion_mode)
         t["fusion"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         mask = binary_label(frame.image, soft, cfg, crf=self.crf)

@@ -130,11 +130,13 @@ def test_efficientnet_shape_and_determinism(effnet, kitti_feats):
     assert effnet.patch_size == effnet.stride == 8
     assert effnet.grid_shape(*img.shape[:2]) == (48, 156)
     assert kitti_feats.shape == (1, 48, 156, effnet.dim) and kitti_feats.dtype == np.float32
-    assert effnet.dim == 80 + 192  # default layers stage4 + stage6
+    assert effnet.dim == 40 + 80 + 112  # default layers stage3 + stage4 + stage5
+    assert effnet.normalization == "tf" and effnet.mean == (127 / 255,) * 3
     assert np.isfinite(kitti_feats).all()
     # each stage L2-normalised per cell
-    norms = np.linalg.norm(kitti_feats[0, :, :, :80], axis=-1)
-    np.testing.assert_allclose(norms[norms > 0.5], 1.0, atol=1e-4)
+    for lo, hi in ((0, 40), (40, 120), (120, 232)):
+        norms = np.linalg.norm(kitti_feats[0, :, :, lo:hi], axis=-1)
+        np.testing.assert_allclose(norms[norms > 0.5], 1.0, atol=1e-4)
     again = effnet.features(img[None])
     np.testing.assert_array_equal(again, kitti_feats)
 
@@ -155,7 +157,7 @@ def test_efficientnet_road_patches_resemble_each_other_more_than_sky(kitti_feats
 
 def test_camera_label_on_kitti_is_high_on_the_road(effnet, kitti_feats):
     img = kitti_image()
-    cam = CameraLabeler(effnet, LabelerConfig())
+    cam = CameraLabeler(effnet, LabelerConfig(), scoring="prototype")
     res = cam.label_from_features(kitti_feats[0], poly_mask(img.shape[:2], TRAJ_POLY))
     assert res.source == "current" and res.n_trajectory_patches >= res.min_feats
     assert res.label.shape == img.shape[:2] and res.label.dtype == np.float32
@@ -441,3 +443,181 @@ def test_alternative_scorings_separate_road_from_background(scoring):
     assert np.nanmax(res.patch_label) == pytest.approx(1.0)
     with pytest.raises(CameraLabelError, match="scoring"):
         CameraLabeler(backbone=object(), scoring="svm")
+
+
+# --------------------------------------------------------------------------- discriminant
+from labeler.camera import (  # noqa: E402
+    discriminant_label,
+    fit_ridge,
+    patch_label,
+    ridge_score,
+    training_patches,
+)
+from labeler.config import ConfigError, from_mapping  # noqa: E402
+
+
+def test_patch_label_is_the_mean_of_known_pixels():
+    lab = np.full((4, 4), np.nan, np.float32)
+    lab[0:2, 0:2] = [[1.0, 0.0], [0.5, 0.5]]  # patch (0, 0): all known, mean 0.5
+    lab[0, 2:4] = 0.8  # patch (0, 1): 2 of 4 known -> exactly half: kept
+    lab[2, 2] = 0.1  # patch (1, 1): 1 of 4 known -> unknown
+    p = patch_label(lab, (2, 2))
+    np.testing.assert_allclose(p[0], [0.5, 0.8], rtol=1e-6)
+    assert np.isnan(p[1]).all()
+    with pytest.raises(CameraLabelError, match="lidar"):
+        patch_label(np.zeros((4, 4, 3)), (2, 2))
+
+
+def test_training_patches_by_the_thresholds():
+    traj = np.zeros((4, 3), bool)
+    traj[3, 1] = True
+    lidar = np.array([[np.nan, np.nan, np.nan],
+                      [0.05, 0.5, 0.99],
+                      [0.2, 0.97, np.nan],
+                      [0.0, 0.0, 0.1]], np.float32)  # the trajectory patch says 0: still road
+    pos, neg = training_patches(traj, lidar, 0.97, 0.2, top_rows=0.25)
+    np.testing.assert_array_equal(pos, [[0, 0, 0], [0, 0, 1], [0, 1, 0], [0, 1, 0]])
+    # top row (0.25 x 4 rows) and l <= 0.2; unknown and 0.5 are neither; never a positive
+    np.testing.assert_array_equal(neg, [[1, 1, 1], [1, 0, 0], [1, 0, 0], [1, 0, 1]])
+    assert not (pos & neg).any()
+    pos_l, neg_l = training_patches(traj, lidar, 0.97, 0.2, top_rows=0.25, negatives="lidar")
+    assert not neg_l[0].any() and neg_l[1, 0]
+    pos_t, neg_t = training_patches(traj, None, 0.97, 0.2, top_rows=0.25, negatives="lidar+top")
+    np.testing.assert_array_equal(pos_t, traj)  # without lidar: the trajectory only
+    np.testing.assert_array_equal(neg_t, np.arange(4)[:, None].repeat(3, 1) == 0)
+    with pytest.raises(CameraLabelError, match="camera_negatives"):
+        training_patches(traj, lidar, negatives="sky")
+
+
+def test_ridge_is_class_balanced_and_exact_on_two_points():
+    # 1-D features: 5 positives at +2, 500 negatives at 0: without penalty the two clusters
+    # land exactly on +1 / -1 whatever the class sizes.
+    X = np.concatenate([np.full((5, 1), 2.0), np.zeros((500, 1))]).astype(np.float32)
+    y = np.arange(505) < 5
+    w = fit_ridge(X, y, ridge=0.0)
+    np.testing.assert_allclose(ridge_score(np.array([[2.0], [0.0], [1.0]]), w), [1, -1, 0], atol=1e-4)
+    # a penalty shrinks the slope but keeps the boundary at the midpoint (classes balanced)
+    w2 = fit_ridge(X, y, ridge=1.0)
+    s = ridge_score(np.array([[2.0], [1.0]]), w2)
+    assert 0 < s[0] < 0.99 and abs(s[1]) < 1e-4
+    with pytest.raises(CameraLabelError, match="both classes"):
+        fit_ridge(X, np.ones(505, bool))
+
+
+def test_discriminant_label_is_a_sigmoid_of_four_s():
+    np.testing.assert_allclose(discriminant_label(np.array([0.0, 1.0, -1.0])),
+                               [0.5, 1 / (1 + np.exp(-4)), 1 / (1 + np.exp(4))], rtol=1e-6)
+
+
+def _snow_scene(seed=0, h=20, w=30, d=6):
+    """Patch features of a winter scene where the cosine to the road prototype cannot tell
+    road from snowbank: both share a large common direction (white), they differ only along
+    a small one.  Rows 0-4 sky, rows 5-19: road in columns 10-19, banks on either side."""
+    rng = np.random.default_rng(seed)
+    white, side, sky = np.eye(d)[0], np.eye(d)[1], np.eye(d)[2]
+    f = np.empty((h, w, d))
+    f[:] = white - 0.15 * side  # bank
+    f[:, 10:20] = white + 0.15 * side  # road
+    f[:5] = sky
+    f += 0.03 * rng.normal(size=f.shape)
+    road = np.zeros((h, w), bool)
+    road[5:, 10:20] = True
+    return f.astype(np.float32), road
+
+
+def test_discriminant_separates_what_the_prototype_cannot():
+    f, road = _snow_scene()
+    H, W = 40, 60  # 2 x 2 pixels per patch
+    traj = np.zeros((H, W), bool)
+    traj[30:, 24:36] = True  # the ego lane: patches rows 15-19, columns 12-17
+    # the lidar knows the near banks (rows 14-19) as background, the road there as road,
+    # nothing farther: the far banks (rows 5-13) must come from the camera
+    lidar = np.full((H, W), np.nan, np.float32)
+    lidar[28:] = 0.0
+    lidar[28:, 20:40] = 1.0
+    cfg = LabelerConfig(min_refrence_feats=10)
+    far_bank = np.zeros_like(road)
+    far_bank[5:14] = True
+    far_bank &= ~road
+    far_road = road.copy()
+    far_road[14:] = False
+    proto = CameraLabeler(backbone=object(), config=cfg, scoring="prototype", min_feats_rule="count")
+    p = proto.label_from_features(f, traj).patch_label
+    assert p[far_bank].mean() > 0.9  # the paper's prototype calls the snowbanks road
+    cam = CameraLabeler(backbone=object(), config=cfg, min_feats_rule="count")
+    assert cam.scoring == "discriminant" and cam.needs_lidar
+    res = cam.label_from_features(f, traj, lidar=lidar)
+    assert res.source == "current"
+    assert res.patch_label[far_road].mean() > 0.9 and res.patch_label[far_bank].mean() < 0.1
+    assert res.patch_label[:5].mean() < 0.1  # sky
+    assert res.label.shape == (H, W) and np.isfinite(res.label).all()
+
+
+def test_discriminant_memory_and_reset():
+    f, road = _snow_scene()
+    traj = np.zeros((40, 60), bool)
+    traj[30:, 24:36] = True
+    lidar = np.where(np.repeat(np.repeat(road, 2, 0), 2, 1), 1.0, 0.0).astype(np.float32)
+    cam = CameraLabeler(backbone=object(), config=LabelerConfig(min_refrence_feats=40),
+                        min_feats_rule="count")
+    first = cam.label_from_features(f, traj, lidar=lidar)  # 150 positive patches
+    assert first.source == "current" and first.n_trajectory_patches == 30
+    assert first.n_reference_patches == 150  # the 200-rule counts the positives
+    assert cam.enough_reference(traj, f.shape[:2], lidar)
+    lost = np.zeros_like(traj)  # no trajectory and no lidar: the model of the frame before
+    assert not cam.enough_reference(lost, f.shape[:2], None)
+    again = cam.label_from_features(_snow_scene(seed=1)[0], lost)
+    assert again.source == "memory"
+    np.testing.assert_allclose(ridge_score(f, cam.model).ravel()[:3], first.similarity.ravel()[:3], rtol=1e-5)
+    assert again.patch_label[road].mean() > 0.9 and again.patch_label[~road].mean() < 0.1
+    cam.reset()
+    res = cam.label_from_features(f, lost)
+    assert res.source == "none" and np.isnan(res.label).all()
+
+
+def test_discriminant_negatives_from_the_top_rows_only_ignore_the_lidar():
+    f, road = _snow_scene()
+    traj = np.zeros((40, 60), bool)
+    traj[30:, 24:36] = True
+    cfg = LabelerConfig(min_refrence_feats=10, camera_negatives="top", camera_negative_top_rows=0.25)
+    cam = CameraLabeler(backbone=object(), config=cfg, min_feats_rule="count")
+    assert not cam.needs_lidar
+    bogus = np.ones((40, 60), np.float32)  # would make everything positive if it were used
+    a = cam.label_from_features(f, traj, lidar=bogus)
+    cam.reset()
+    b = cam.label_from_features(f, traj)
+    np.testing.assert_array_equal(a.patch_label, b.patch_label)
+    assert a.patch_label[:5].mean() < 0.1 and a.patch_label[15:, 12:18].mean() > 0.9
+
+
+def test_camera_config_fields_are_validated_by_name():
+    cfg = from_mapping({"features_layers": "stage4+stage6", "camera_scoring": "prototype",
+                        "features_normalization": "imagenet", "fusion_mode": "confidence"})
+    assert cfg.features_layers == ("stage4", "stage6") and cfg.to_dict()["features_layers"] == ["stage4", "stage6"]
+    for bad, key in (({"features_layers": ["stage9"]}, "features_layers"),
+                     ({"features_layers": []}, "features_layers"),
+                     ({"features_stride": 12}, "features_stride"),
+                     ({"features_normalization": "caffe"}, "features_normalization"),
+                     ({"camera_scoring": "svm"}, "camera_scoring"),
+                     ({"camera_negatives": "sky"}, "camera_negatives"),
+                     ({"camera_positive_threshold": 1.5}, "camera_positive_threshold"),
+                     ({"camera_negative_threshold": 0.98}, "camera_negative_threshold"),
+                     ({"camera_negative_top_rows": 1.0}, "camera_negative_top_rows"),
+                     ({"camera_ridge": -0.1}, "camera_ridge"),
+                     ({"fusion_mode": "max"}, "fusion_mode")):
+        with pytest.raises(ConfigError, match=f"^{key}:"):
+            from_mapping(bad)
+
+
+def test_backbone_follows_the_camera_config():
+    from labeler.camera import backbone_options
+
+    cfg = LabelerConfig(features_layers=("stage4", "stage6"), features_normalization="imagenet",
+                        features_stride=16)
+    cam = CameraLabeler(config=cfg)
+    bb = cam.backbone
+    assert bb.layers == ("stage4", "stage6") and bb.dim == 80 + 192 and bb.patch_size == 16
+    assert bb.mean == registry.IMAGENET_MEAN
+    assert backbone_options(LabelerConfig(features="dinov2")) == {}
+    with pytest.raises(BackboneError, match="features_normalization"):
+        create_backbone("efficientnet-lite0", device="cpu", normalization="caffe")

@@ -15,7 +15,13 @@ from labeler.crf import (
     threshold_label,
     unary_from_label,
 )
-from labeler.fusion import FusionError, fuse_labels, fuse_lidar_camera, parse_components
+from labeler.fusion import (
+    FusionError,
+    confidence_fusion,
+    fuse_labels,
+    fuse_lidar_camera,
+    parse_components,
+)
 from labeler.metrics import confusion
 
 NAN = np.nan
@@ -44,6 +50,25 @@ def test_fusion_of_any_subset_is_the_mean_of_the_known():
         fuse_labels([a, np.zeros((2, 3))])
     with pytest.raises(FusionError, match="nothing to fuse"):
         fuse_labels([None, None])
+
+
+def test_confidence_fusion_by_hand():
+    lidar = np.array([[1.0, 0.5, 0.0, 0.75], [NAN, 0.9, NAN, 0.0]], np.float32)
+    cam = np.array([[0.0, 0.2, 1.0, 1.0], [0.3, NAN, NAN, 0.0]], np.float32)
+    f = confidence_fusion(lidar, cam)
+    # w = |2l - 1|, camera weight 0.5: (1*1 + .5*0)/1.5; lidar unsure (w 0) -> the camera;
+    # (1*0 + .5*1)/1.5; (.5*.75 + .5*1)/1; camera alone; lidar alone; neither -> 0; agree.
+    np.testing.assert_allclose(f, [[2 / 3, 0.2, 1 / 3, 0.875], [0.3, 0.9, 0.0, 0.0]], rtol=1e-6)
+    # against the paper's mean: a sure lidar label outvotes a sure camera
+    assert f[0, 0] > 0.5 and fuse_lidar_camera(lidar, cam)[0, 0] == pytest.approx(0.5)
+    np.testing.assert_allclose(fuse_lidar_camera(lidar, cam, mode="confidence"), f)
+    assert np.isnan(confidence_fusion(lidar, cam, unknown=np.nan)[1, 2])
+    # a component that is off: the other alone, in both modes
+    np.testing.assert_allclose(fuse_lidar_camera(None, cam, mode="confidence"), np.nan_to_num(cam, nan=0))
+    with pytest.raises(FusionError, match="fusion_mode"):
+        fuse_lidar_camera(lidar, cam, mode="max")
+    with pytest.raises(FusionError, match="camera_weight"):
+        confidence_fusion(lidar, cam, camera_weight=0.0)
 
 
 def test_component_names_for_the_ablation():

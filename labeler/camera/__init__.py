@@ -2,12 +2,24 @@
 
 Backbones behind one registry (``create_backbone``, ``list_backbones``,
 ``register_backbone``), the trajectory prototype with its memory across frames
-(``PrototypeMemory``), and the camera label l_cam (``CameraLabeler`` and the pure functions
+(``PrototypeMemory``), the per-frame discriminant between trajectory/lidar road and lidar
+background (``labeler.camera.discriminant``, the default scoring), and the camera label l_cam (``CameraLabeler`` and the pure functions
 of ``labeler.camera.label``).  torch is imported only when a backbone is built.
 """
+from .discriminant import (
+    NEGATIVE_SOURCES,
+    discriminant_label,
+    fit_discriminant,
+    fit_ridge,
+    patch_label,
+    ridge_score,
+    training_patches,
+)
 from .label import (
+    CAMERA_SCORINGS,
     CameraLabel,
     CameraLabeler,
+    backbone_options,
     camera_label_from_similarity,
     camera_patch_label,
     cosine_similarity,
@@ -34,5 +46,7 @@ __all__ = [
     "build_reference", "mean_prototype", "min_feats_for_grid", "patch_fraction",
     "prototype_update", "trajectory_patches", "camera_label_from_similarity",
     "camera_patch_label", "cosine_similarity", "normalised_similarity", "similarity",
-    "upsample_patch_label",
+    "upsample_patch_label", "CAMERA_SCORINGS", "NEGATIVE_SOURCES", "backbone_options",
+    "discriminant_label", "fit_discriminant", "fit_ridge", "patch_label", "ridge_score",
+    "training_patches",
 ]

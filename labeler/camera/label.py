@@ -12,6 +12,13 @@ centres land on ((c + 0.5) W / w - 0.5, (r + 0.5) H / h - 0.5), borders clamp).
 ``"knn"`` (mean cosine to the ``knn_k`` most similar trajectory patches).  The normalisation
 and the exponential are the same for all three.
 
+``"discriminant"`` (the default, ``labeler.camera.discriminant``) replaces both: a per-frame
+ridge regression between positive patches (trajectory + confident lidar road) and negative
+ones (confident lidar background + the top rows), l_cam = sigmoid(4 s).  It needs the frame's
+lidar pixel label (``lidar=`` of ``label_from_features``); without one only the trajectory is
+positive and the top rows negative.  Its 200-rule counts the positive patches; the model of
+the last frame that had enough is remembered like the prototype.
+
 If the frame's maximum similarity is not positive (possible only with a remembered
 reference) C is left unnormalised, so nothing looks like road.  A frame without any
 reference (too few trajectory patches and none before) gets an all-NaN label: unknown.
@@ -23,6 +30,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .discriminant import (
+    discriminant_label,
+    fit_discriminant,
+    patch_label as lidar_patch_label,
+    ridge_score,
+    training_patches,
+)
 from .prototype import (
     MIN_FEATS_RULES,
     SCORINGS,
@@ -31,6 +45,8 @@ from .prototype import (
     min_feats_for_grid,
     trajectory_patches,
 )
+
+CAMERA_SCORINGS = ("discriminant",) + SCORINGS
 
 
 def cosine_similarity(features: np.ndarray, reference: np.ndarray, eps: float = 1e-12) -> np.ndarray:
@@ -102,36 +118,52 @@ class CameraLabel:
 
     label: np.ndarray  # (H, W) float32 in [0, 1]; all NaN = unknown
     patch_label: np.ndarray  # (h, w) float32 (NaN = unknown)
-    similarity: np.ndarray  # (h, w) float32 C (NaN = unknown)
+    similarity: np.ndarray  # (h, w) float32 C, or the score s of the discriminant (NaN = unknown)
     trajectory_patches: np.ndarray  # (h, w) bool
     source: str  # "current" | "memory" | "none"
     n_trajectory_patches: int
     min_feats: int  # the threshold used on this grid
+    n_reference_patches: int = -1  # what the 200-rule counted (discriminant: the positives)
+
+    def __post_init__(self):
+        if self.n_reference_patches < 0:
+            self.n_reference_patches = self.n_trajectory_patches
 
     @property
     def known(self) -> bool:
         return self.source != "none"
 
 
-class CameraLabeler:
-    """Backbone + prototype memory + l_cam for the frames of one sequence, in order.
+def backbone_options(config) -> dict:
+    """Constructor arguments a config gives its backbone beyond name/checkpoint/device/batch."""
+    if config.features == "efficientnet-lite0":
+        return {"layers": tuple(config.features_layers), "stride": int(config.features_stride),
+                "normalization": config.features_normalization}
+    return {}
 
-    ``backbone``: a ``Backbone`` (default: ``create_backbone(config.features, ...)``).
-    ``scoring``: ``prototype`` (paper) | ``kmeans`` | ``knn``.
+
+class CameraLabeler:
+    """Backbone + reference memory + l_cam for the frames of one sequence, in order.
+
+    ``backbone``: a ``Backbone`` (default: ``create_backbone(config.features, ...)`` with
+    ``backbone_options(config)``).
+    ``scoring``: ``discriminant`` | ``prototype`` (paper) | ``kmeans`` | ``knn`` (default:
+    ``config.camera_scoring``).
     ``min_patch_fraction``: share of a patch's area in the trajectory mask for it to count.
     ``min_feats_rule``: ``fraction`` (scale min_refrence_feats from the paper's 28x87 grid to
     this grid) | ``count`` (use the number as is).
     """
 
-    def __init__(self, backbone=None, config=None, scoring: str = "prototype",
+    def __init__(self, backbone=None, config=None, scoring: str | None = None,
                  min_patch_fraction: float = 0.5, min_feats_rule: str = "fraction",
                  kmeans_k: int = 4, knn_k: int = 10, max_reference: int = 1024):
         if config is None:
             from labeler.config import LabelerConfig
 
             config = LabelerConfig()
-        if scoring not in SCORINGS:
-            raise CameraLabelError(f"scoring: must be one of {SCORINGS}, got {scoring!r}")
+        scoring = config.camera_scoring if scoring is None else scoring
+        if scoring not in CAMERA_SCORINGS:
+            raise CameraLabelError(f"scoring: must be one of {CAMERA_SCORINGS}, got {scoring!r}")
         if min_feats_rule not in MIN_FEATS_RULES:
             raise CameraLabelError(
                 f"min_feats_rule: must be one of {MIN_FEATS_RULES}, got {min_feats_rule!r}"
@@ -145,9 +177,16 @@ class CameraLabeler:
         self.min_feats_rule = min_feats_rule
         self.knn_k = int(knn_k)
         self.memory = PrototypeMemory(
-            min_feats=config.min_refrence_feats, scoring=scoring, kmeans_k=kmeans_k,
-            max_reference=max_reference,
+            min_feats=config.min_refrence_feats,
+            scoring="prototype" if scoring == "discriminant" else scoring,
+            kmeans_k=kmeans_k, max_reference=max_reference,
         )
+        self.model: np.ndarray | None = None  # discriminant: (D + 1,) of the last good frame
+
+    @property
+    def needs_lidar(self) -> bool:
+        """Whether the scoring learns from the frame's lidar label (pass it as ``lidar=``)."""
+        return self.scoring == "discriminant" and self.config.camera_negatives != "top"
 
     @property
     def backbone(self):
@@ -157,17 +196,23 @@ class CameraLabeler:
             c = self.config
             self._backbone = create_backbone(
                 c.features, checkpoint=c.features_checkpoint, device=c.features_device,
-                batch_size=c.features_batch_size,
+                batch_size=c.features_batch_size, **backbone_options(c),
             )
         return self._backbone
 
     def reset(self) -> None:
-        """Forget the remembered prototype (a new sequence starts)."""
+        """Forget the remembered reference (a new sequence starts)."""
         self.memory.reset()
+        self.model = None
 
     def label_from_features(self, features: np.ndarray, trajectory_mask: np.ndarray,
-                            image_shape: tuple[int, int] | None = None) -> CameraLabel:
-        """One frame from its (h, w, D) features; updates the prototype memory."""
+                            image_shape: tuple[int, int] | None = None,
+                            lidar: np.ndarray | None = None) -> CameraLabel:
+        """One frame from its (h, w, D) features; updates the reference memory.
+
+        ``lidar``: the frame's (H, W) lidar pixel label (NaN = unknown), used by the
+        ``discriminant`` scoring (ignored by the others).
+        """
         f = np.asarray(features, np.float32)
         if f.ndim != 3:
             raise CameraLabelError(f"features: expected (h, w, D), got shape {f.shape}")
@@ -179,30 +224,74 @@ class CameraLabeler:
             raise CameraLabelError(
                 f"trajectory_mask: shape {mask.shape} differs from the image {shape}"
             )
+        if lidar is not None and np.shape(lidar) != shape:
+            raise CameraLabelError(f"lidar: shape {np.shape(lidar)} differs from the image {shape}")
         grid = f.shape[:2]
         traj = trajectory_patches(mask.astype(bool), grid, self.min_patch_fraction)
         need = min_feats_for_grid(self.config.min_refrence_feats, grid, self.min_feats_rule)
+        if self.scoring == "discriminant":
+            return self._discriminant(f, traj, need, shape, lidar)
         ref, source, n = self.memory.update(f, traj, min_feats=need)
         if ref is None:
-            nan = np.full(grid, np.nan, np.float32)
-            return CameraLabel(np.full(shape, np.nan, np.float32), nan, nan.copy(), traj,
-                               source, n, need)
+            return self._unknown(grid, shape, traj, source, n, need)
         C, lp = camera_patch_label(f, ref, self.config.camera_label_std, self.scoring, self.knn_k)
         return CameraLabel(upsample_patch_label(lp, shape), lp, C.astype(np.float32), traj,
                            source, n, need)
 
-    def label(self, image: np.ndarray, trajectory_mask: np.ndarray) -> CameraLabel:
-        """One frame: (H, W, 3) uint8 RGB image and its (H, W) trajectory mask."""
-        return self.label_batch([image], [trajectory_mask])[0]
+    def enough_reference(self, trajectory_mask: np.ndarray, grid: tuple[int, int],
+                         lidar: np.ndarray | None = None) -> bool:
+        """Whether a frame would give a new reference (the 200-rule), without its features."""
+        traj = trajectory_patches(np.asarray(trajectory_mask, bool), grid, self.min_patch_fraction)
+        need = max(min_feats_for_grid(self.config.min_refrence_feats, grid, self.min_feats_rule), 1)
+        if self.scoring != "discriminant":
+            return int(traj.sum()) >= need
+        pos, neg = self._samples(traj, grid, lidar)
+        return int(pos.sum()) >= need and int(neg.sum()) >= need
 
-    def label_batch(self, images, trajectory_masks) -> list[CameraLabel]:
+    def _samples(self, traj, grid, lidar) -> tuple[np.ndarray, np.ndarray]:
+        c = self.config
+        lp = None if lidar is None or c.camera_negatives == "top" else lidar_patch_label(lidar, grid)
+        return training_patches(traj, lp, c.camera_positive_threshold, c.camera_negative_threshold,
+                                c.camera_negative_top_rows, c.camera_negatives)
+
+    def _discriminant(self, f, traj, need, shape, lidar) -> CameraLabel:
+        grid = f.shape[:2]
+        pos, neg = self._samples(traj, grid, lidar)
+        n = int(pos.sum())
+        if n >= max(need, 1) and int(neg.sum()) >= max(need, 1):
+            self.model = fit_discriminant(f, pos, neg, self.config.camera_ridge)
+            source = "current"
+        elif self.model is not None:
+            source = "memory"
+        else:
+            return self._unknown(grid, shape, traj, "none", int(traj.sum()), need, n)
+        s = ridge_score(f, self.model)
+        lp_cam = discriminant_label(s)
+        return CameraLabel(upsample_patch_label(lp_cam, shape), lp_cam, s.astype(np.float32),
+                           traj, source, int(traj.sum()), need, n)
+
+    @staticmethod
+    def _unknown(grid, shape, traj, source, n, need, n_ref=-1) -> CameraLabel:
+        nan = np.full(grid, np.nan, np.float32)
+        return CameraLabel(np.full(shape, np.nan, np.float32), nan, nan.copy(), traj, source, n,
+                           need, n_ref)
+
+    def label(self, image: np.ndarray, trajectory_mask: np.ndarray,
+              lidar: np.ndarray | None = None) -> CameraLabel:
+        """One frame: (H, W, 3) uint8 RGB image, its (H, W) trajectory mask (and lidar label)."""
+        return self.label_batch([image], [trajectory_mask], None if lidar is None else [lidar])[0]
+
+    def label_batch(self, images, trajectory_masks, lidars=None) -> list[CameraLabel]:
         """Frames of one sequence in order (features batched; memory carried in order)."""
         images = list(images)
         masks = list(trajectory_masks)
+        lids = [None] * len(images) if lidars is None else list(lidars)
         if len(images) != len(masks):
             raise CameraLabelError(
                 f"trajectory_masks: {len(masks)} masks for {len(images)} images"
             )
+        if len(lids) != len(images):
+            raise CameraLabelError(f"lidars: {len(lids)} lidar labels for {len(images)} images")
         if not images:
             return []
         shapes = {np.asarray(im).shape for im in images}
@@ -210,4 +299,4 @@ class CameraLabeler:
             raise CameraLabelError(f"images: a batch must share one size, got {sorted(shapes)}")
         feats = self.backbone.features(np.stack([np.asarray(im) for im in images]))
         H, W = np.asarray(images[0]).shape[:2]
-        return [self.label_from_features(f, m, (H, W)) for f, m in zip(feats, masks)]
+        return [self.label_from_features(f, m, (H, W), l) for f, m, l in zip(feats, masks, lids)]

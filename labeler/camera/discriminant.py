@@ -1,0 +1,150 @@
+"""The camera label as a per-frame discriminant (an extension of method step 11).
+
+The paper scores every patch by its cosine to the mean trajectory feature.  On winter scenes
+where snowbanks, fields and the road are all white, every patch is close to that prototype
+(docs/camera-tuning.md: C 22-46 IoU with EfficientNet-Lite0 features, whatever the
+calibration).  What the camera lacks is *negative* evidence, and the autolabel has it without
+any human label:
+
+* positives: the trajectory patches (road by construction) and the patches the lidar label
+  calls road with confidence (known and l_lidar >= ``positive_threshold``, 0.97);
+* negatives: the patches the lidar label calls background with confidence (known and
+  l_lidar <= ``negative_threshold``, 0.2) and the top ``top_rows`` (15 %) of the patch rows
+  (sky, tree tops, facades: never road in a forward camera), minus any positive.
+
+A ridge regression on the patch features (targets +1 / -1, the two classes weighted equally,
+penalty ``ridge`` x the mean feature variance, unpenalised bias) is fitted on them per frame,
+and every patch gets l_cam = sigmoid(4 s), s = w . f + b (s is about +1 on road and -1 on
+background, so l_cam is about 0.98 / 0.02 on the training classes and 0.5 on the fitted
+boundary).  The camera then labels what the lidar does not reach (beyond its range, its
+field of view, under it) and disagrees with it where the appearance says otherwise.
+
+All functions are pure and vectorised; ``CameraLabeler`` (``labeler.camera.label``) holds the
+model of the last frame that had enough samples (the 200-rule, counted on the positives).
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .prototype import CameraLabelError
+
+NEGATIVE_SOURCES = ("lidar+top", "lidar", "top")
+SCORE_SLOPE = 4.0  # l_cam = sigmoid(SCORE_SLOPE * s)
+
+
+def patch_label(label: np.ndarray, grid_shape: tuple[int, int], min_known: float = 0.5) -> np.ndarray:
+    """A pixel label (H, W), NaN = unknown, reduced to the patch grid (h, w).
+
+    Each patch gets the mean of its known pixels (exact area average, ``cv2.resize``
+    INTER_AREA, the grid convention of ``labeler.camera.registry``) where at least
+    ``min_known`` of its area is known, else NaN.
+    """
+    lab = np.asarray(label, np.float32)
+    if lab.ndim != 2:
+        raise CameraLabelError(f"lidar: expected an (H, W) pixel label, got shape {lab.shape}")
+    h, w = int(grid_shape[0]), int(grid_shape[1])
+    if h > lab.shape[0] or w > lab.shape[1]:
+        raise CameraLabelError(f"lidar: {lab.shape} is smaller than the patch grid {(h, w)}")
+    known = np.isfinite(lab)
+    kf = cv2.resize(known.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    vs = cv2.resize(np.where(known, lab, 0.0).astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+    ok = kf >= min_known - 1e-6
+    out = np.full((h, w), np.nan, np.float32)
+    out[ok] = vs[ok] / kf[ok]
+    return out
+
+
+def training_patches(
+    trajectory: np.ndarray,
+    lidar: np.ndarray | None,
+    positive_threshold: float = 0.97,
+    negative_threshold: float = 0.2,
+    top_rows: float = 0.15,
+    negatives: str = "lidar+top",
+) -> tuple[np.ndarray, np.ndarray]:
+    """(positive, negative) (h, w) bool patch masks, disjoint.
+
+    ``trajectory`` (h, w) bool; ``lidar`` (h, w) patch lidar label (NaN = unknown) or None
+    (then only the trajectory is positive and only the top rows can be negative).
+    """
+    traj = np.asarray(trajectory, bool)
+    if traj.ndim != 2:
+        raise CameraLabelError(f"trajectory: expected (h, w) patches, got shape {traj.shape}")
+    if negatives not in NEGATIVE_SOURCES:
+        raise CameraLabelError(f"camera_negatives: must be one of {NEGATIVE_SOURCES}, got {negatives!r}")
+    if not 0 <= top_rows < 1:
+        raise CameraLabelError(f"camera_negative_top_rows: must be in [0, 1), got {top_rows}")
+    pos = traj.copy()
+    neg = np.zeros_like(traj)
+    if lidar is not None:
+        lp = np.asarray(lidar, np.float32)
+        if lp.shape != traj.shape:
+            raise CameraLabelError(f"lidar: patch shape {lp.shape} differs from the trajectory's {traj.shape}")
+        with np.errstate(invalid="ignore"):
+            pos |= lp >= positive_threshold  # NaN compares False: unknown is neither
+            if negatives in ("lidar+top", "lidar"):
+                neg |= lp <= negative_threshold
+    if negatives in ("lidar+top", "top"):
+        neg[: int(round(top_rows * traj.shape[0]))] = True
+    return pos, neg & ~pos
+
+
+def fit_ridge(X: np.ndarray, y: np.ndarray, ridge: float = 1e-2) -> np.ndarray:
+    """Class-balanced ridge regression of +1 (y True) / -1 (y False) on X (N, D).
+
+    Minimises sum_i a_i (w . x_i + b - t_i)^2 + lam |w|^2 with a_i = 1 / (2 N_class(i)) and
+    lam = ``ridge`` x trace(sum_i a_i x_i x_i^T) / D (so the penalty is relative to the
+    features' scale); the bias b is not penalised.  Returns (D + 1,) float32: w then b.
+    """
+    X = np.asarray(X, np.float32)
+    y = np.asarray(y, bool)
+    if X.ndim != 2 or y.shape != (len(X),):
+        raise CameraLabelError(f"features: expected (N, D) with N labels, got {X.shape} and {y.shape}")
+    n_pos, n_neg = int(y.sum()), int((~y).sum())
+    if n_pos == 0 or n_neg == 0:
+        raise CameraLabelError(f"samples: need both classes, got {n_pos} positive and {n_neg} negative")
+    if ridge < 0:
+        raise CameraLabelError(f"camera_ridge: must be >= 0, got {ridge}")
+    a = np.where(y, 0.5 / n_pos, 0.5 / n_neg).astype(np.float64)
+    Xa = np.concatenate([X, np.ones((len(X), 1), np.float32)], axis=1)
+    Xw = Xa * a[:, None].astype(np.float32)
+    A = (Xw.T @ Xa).astype(np.float64)
+    b = Xw.T @ np.where(y, 1.0, -1.0).astype(np.float32)
+    D = X.shape[1]
+    lam = ridge * max(float(np.trace(A[:D, :D])) / D, 1e-12)
+    A[np.arange(D), np.arange(D)] += lam
+    try:
+        w = np.linalg.solve(A, b.astype(np.float64))
+    except np.linalg.LinAlgError:  # singular only without penalty: least squares instead
+        w = np.linalg.lstsq(A, b.astype(np.float64), rcond=None)[0]
+    return w.astype(np.float32)
+
+
+def ridge_score(features: np.ndarray, model: np.ndarray) -> np.ndarray:
+    """s = w . f + b for features (..., D) and a (D + 1,) model -> (...)."""
+    f = np.asarray(features, np.float32)
+    m = np.asarray(model, np.float32).reshape(-1)
+    if f.shape[-1] + 1 != len(m):
+        raise CameraLabelError(f"model: {len(m) - 1} weights for {f.shape[-1]}-d features")
+    return f @ m[:-1] + m[-1]
+
+
+def discriminant_label(score: np.ndarray, slope: float = SCORE_SLOPE) -> np.ndarray:
+    """l_cam = sigmoid(slope * s), float32 in (0, 1)."""
+    z = np.clip(np.asarray(score, np.float32) * np.float32(slope), -40.0, 40.0)
+    return (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
+
+
+def fit_discriminant(features: np.ndarray, positive: np.ndarray, negative: np.ndarray,
+                     ridge: float = 1e-2) -> np.ndarray:
+    """The per-frame model from (h, w, D) features and the two (h, w) patch masks."""
+    f = np.asarray(features, np.float32)
+    pos, neg = np.asarray(positive, bool), np.asarray(negative, bool)
+    if f.ndim != 3 or pos.shape != f.shape[:2] or neg.shape != f.shape[:2]:
+        raise CameraLabelError(
+            f"features {f.shape}: expected (h, w, D) with (h, w) masks, got {pos.shape} and {neg.shape}"
+        )
+    X = np.concatenate([f[pos], f[neg]])
+    y = np.concatenate([np.ones(int(pos.sum()), bool), np.zeros(int(neg.sum()), bool)])
+    return fit_ridge(X, y, ridge)

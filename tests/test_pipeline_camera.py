@@ -1,0 +1,124 @@
+"""The camera cue inside the pipeline: what it learns from, how it is fused, that the
+ablation's rows are the autolabel's own output, and that the paper's method stays available."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from labeler.ablation import ROWS, run_ablation
+from labeler.camera import create_backbone
+from labeler.fusion import confidence_fusion
+from labeler.layouts import open_sequence
+from labeler.metrics import Confusion, confusion
+from labeler.pipeline import Autolabeler
+
+MARGIN = {"small_suburb": 0.02, "full_countryside": 0.2}  # measured: +0.036, +0.36
+PAPER = {"camera_scoring": "prototype", "features_layers": ["stage4", "stage6"],
+         "features_normalization": "imagenet"}
+
+
+@pytest.fixture(scope="module")
+def seq(small_suburb):
+    return open_sequence(small_suburb)
+
+
+@pytest.fixture(scope="module")
+def backbone(seq):
+    c = seq.config
+    return create_backbone(c.features, device="cpu", layers=c.features_layers,
+                           stride=c.features_stride, normalization=c.features_normalization)
+
+
+def _chunks(seq, n=4):
+    frames = [seq[i] for i in range(len(seq))]
+    return [frames[i:i + n] for i in range(0, len(frames), n)]
+
+
+def test_ablation_camera_rows_are_the_autolabel_output(seq, backbone):
+    rows = tuple(r for r in ROWS if r[0] in ("C", "C+H+G", "C+H+G+CRF"))
+    abl = run_ablation(seq, seq.config, backbone=backbone, rows=rows, progress=False)["rows"]
+    got = {}
+    for name, crf, comps in (("C", False, ("camera",)), ("C+H+G", False, None),
+                             ("C+H+G+CRF", True, None)):
+        lab = Autolabeler(seq.config, components=comps or ("camera", "height", "gradient"),
+                          crf=crf, backbone=backbone)
+        total = Confusion(0, 0, 0)
+        for chunk in _chunks(seq):
+            for f, out in zip(chunk, lab.label_batch(chunk)):
+                total = total + confusion(out.mask, f.gt_mask)
+        got[name] = total
+    for name, c in got.items():
+        assert (abl[name]["tp"], abl[name]["fp"], abl[name]["fn"]) == (c.tp, c.fp, c.fn), name
+
+
+def test_camera_learns_from_the_lidar_label_whatever_is_fused(seq, backbone):
+    f = seq[0]
+    full = Autolabeler(seq.config, backbone=backbone).label(f)
+    cam_only = Autolabeler(seq.config, components=("camera",), crf=False, backbone=backbone).label(f)
+    cam_h = Autolabeler(seq.config, components=("camera", "height"), crf=False, backbone=backbone).label(f)
+    assert full.prototype_source == "current"
+    np.testing.assert_array_equal(cam_only.camera, full.camera)
+    np.testing.assert_array_equal(cam_h.camera, full.camera)
+    # the camera is not the lidar label: it labels beyond the lidar's reach too
+    beyond = np.isnan(full.lidar)
+    assert np.isfinite(full.camera[beyond]).all()
+    assert (full.camera[beyond & f.gt_mask] > 0.5).mean() > 0.5
+    assert (full.camera[beyond & ~f.gt_mask] < 0.5).mean() > 0.9
+    # without lidar negatives (top rows only) the label changes: the lidar label is used
+    top = Autolabeler(seq.config.replace(camera_negatives="top"), components=("camera",),
+                      crf=False, backbone=backbone).label(f)
+    assert not np.allclose(top.camera, full.camera)
+
+
+@pytest.fixture(scope="module")
+def full_countryside(tmp_path_factory):
+    """3 frames at the camera's own 1224x400: snowbanks and fields as white as the road."""
+    from conftest import synthesize
+
+    return synthesize(tmp_path_factory.mktemp("full") / "c", "countryside", 3, seed=31,
+                      width=1224, height=400)
+
+
+@pytest.mark.parametrize("scene", ["small_suburb", "full_countryside"])
+def test_the_discriminant_beats_the_papers_prototype(scene, request, backbone):
+    path = request.getfixturevalue(scene)
+    ious = {}
+    for name, s, bb in (("discriminant", open_sequence(path), backbone),
+                        ("prototype", open_sequence(path, overrides=PAPER), None)):
+        lab = Autolabeler(s.config, components=("camera",), crf=False, backbone=bb)
+        total = Confusion(0, 0, 0)
+        for f in s:
+            total = total + confusion(lab.label(f).mask, f.gt_mask)
+        ious[name] = total.scores()["iou"]
+    assert ious["discriminant"] > 0.75 and ious["discriminant"] > ious["prototype"] + MARGIN[scene], ious
+
+
+def test_papers_method_is_available_by_config(small_suburb):
+    paper_seq = open_sequence(small_suburb, overrides=PAPER)
+    lab = Autolabeler(paper_seq.config)
+    assert lab.camera.scoring == "prototype" and lab.camera.backbone.dim == 80 + 192
+    assert lab.camera.backbone.normalization == "imagenet"
+    out = lab.label(paper_seq[0])
+    assert out.prototype_source == "current"
+    assert np.nanmax(out.camera) == pytest.approx(1.0, abs=1e-3)  # C / max(C): the best patch is 1
+
+
+def test_confidence_fusion_flows_through_the_pipeline(seq, backbone):
+    cfg = seq.config.replace(fusion_mode="confidence")
+    out = Autolabeler(cfg, crf=False, backbone=backbone).label(seq[1])
+    np.testing.assert_allclose(out.soft, confidence_fusion(out.lidar, out.camera), atol=1e-6)
+    np.testing.assert_array_equal(out.mask, out.soft > 0.5)
+    mean = Autolabeler(seq.config, crf=False, backbone=backbone).label(seq[1])
+    assert not np.allclose(mean.soft, out.soft)
+
+
+def test_warm_up_reproduces_the_camera_with_other_lidar_cues(seq, backbone):
+    comps = ("camera", "height")
+    lab = Autolabeler(seq.config, components=comps, crf=False, backbone=backbone)
+    sequential = [lab.label(f) for f in seq]
+    lab.reset()
+    assert lab.camera.model is None
+    assert lab.warm_up(seq, 3)
+    resumed = lab.label(seq[3])
+    np.testing.assert_array_equal(resumed.camera, sequential[3].camera)
+    np.testing.assert_array_equal(resumed.soft, sequential[3].soft)
