@@ -8,7 +8,8 @@ from typing import Any
 
 AUTOLABEL_COMPONENTS = ("camera", "height", "gradient")
 # Labeler params that name backbones, files and devices on the server: never set per call.
-SERVER_KEYS = ("features", "features_checkpoint", "features_device", "features_batch_size")
+SERVER_KEYS = ("features", "features_checkpoint", "features_device", "features_batch_size",
+               "features_layers", "features_stride", "features_normalization")
 TOKEN_ENV = "ROADTRACE_TOKEN"
 MiB = 1024 * 1024
 
