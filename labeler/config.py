@@ -80,7 +80,7 @@ class LabelerConfig:
     crf_bilateral_srgb: float = 3.0
     crf_bilateral_compat: float = 4.0
     crf_mode: str = "fast"  # "full": at image resolution; "fast": on a grid reduced by crf_scale
-    crf_scale: float = 0.3  # fast mode: CRF grid / image size (sxy scaled alike)
+    crf_scale: float = 0.4  # fast mode: CRF grid / image size (sxy scaled alike); see README
     # --- vehicle origin points (lidar frame, m) and image crop -------------------------------
     center_scan_loc: tuple[float, float, float] = _vec3(2.0, 0.0, -2.1)
     l_wheel_scan_loc: tuple[float, float, float] = _vec3(2.0, 1.0, -2.1)

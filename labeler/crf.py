@@ -7,7 +7,7 @@ iterations; road where its marginal wins.  Without CRF: road where l > 0.5.
 
 Speed: the full CRF on a 1224x400 image costs about 1.3-1.8 s on one core, mostly building
 the permutohedral lattices (halving the iterations saves only ~20 %).  ``mode="fast"`` runs
-the same CRF on the image and label resized by ``scale`` (default ``FAST_SCALE`` = 0.3), with
+the same CRF on the image and label resized by ``scale`` (default ``FAST_SCALE`` = 0.4), with
 both spatial widths (sxy) multiplied by ``scale`` so the kernels cover the same part of the
 scene (srgb, a colour width, stays), then upsamples the road marginal bilinearly to full size
 and takes argmax there: ~0.15-0.25 s, 1/8 to 1/11 of the full CRF's time.
@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 CRF_MODES = ("full", "fast")
-FAST_SCALE = 0.3
+FAST_SCALE = 0.4
 
 
 class CRFError(ValueError):
