@@ -6,9 +6,11 @@ threshold, l_cam with its prototype memory), then each row fuses its subset:
 C, H, G (no threshold), G, H+G, C+H, C+G, C+H+G, C+H+G+CRF — and H+G+CRF, the lidar-only
 label with the same refinement, which the camera cue has to beat to earn its place.
 Rows without CRF threshold the fused label at 0.5; unknown pixels count as background.
-Rows with C fuse exactly as ``roadtrace autolabel`` does (``fuse_lidar_camera`` with the
-config's ``fusion_mode``), and the camera learns from the H+G lidar label in every row, as the
-pipeline's camera does, so C+H+G (+CRF) is the autolabel's own output.
+Rows with C fuse exactly as ``roadtrace autolabel --components ...`` does
+(``fuse_lidar_camera`` with the config's ``fusion_mode``). The camera learns only from the
+lidar cues of its own row (its "teacher"): C alone from the trajectory and the top rows, C+H
+from H, C+G from G, C+H+G from H+G; so no row sees a cue it does not name, and C+H+G (+CRF) is
+the autolabel's own output.
 """
 from __future__ import annotations
 
@@ -27,22 +29,41 @@ from .lidar import lidar_labels, point_pixel_label
 from .metrics import Confusion, confusion
 from .trajectory import fit_trajectory
 
+# "C" is the camera taught by no lidar cue; "C|X" the camera taught by lidar cue X.
 ROWS = (
     ("C", ("C",), False),
     ("H", ("H",), False),
     ("G without threshold", ("Gn",), False),
     ("G", ("G",), False),
     ("H+G", ("HG",), False),
-    ("C+H", ("C", "H"), False),
-    ("C+G", ("C", "G"), False),
-    ("C+H+G", ("C", "HG"), False),
+    ("C+H", ("C|H", "H"), False),
+    ("C+G", ("C|G", "G"), False),
+    ("C+H+G", ("C|HG", "HG"), False),
     ("H+G+CRF", ("HG",), True),
-    ("C+H+G+CRF", ("C", "HG"), True),
+    ("C+H+G+CRF", ("C|HG", "HG"), True),
 )
 
 
-def frame_cues(frame, cfg: LabelerConfig, camera, feats=None) -> dict[str, np.ndarray]:
-    """Pixel labels of every cue for one frame: C, H, G, Gn (no threshold), HG."""
+def _camera_part(part: str) -> bool:
+    return part == "C" or part.startswith("C|")
+
+
+def camera_teachers(rows=ROWS) -> list[str | None]:
+    """The lidar cues the rows' cameras learn from (None: the camera alone)."""
+    out: list[str | None] = []
+    for _, parts, _ in rows:
+        for p in parts:
+            if _camera_part(p):
+                t = p[2:] if p.startswith("C|") else None
+                if t not in out:
+                    out.append(t)
+    return out
+
+
+def frame_cues(frame, cfg: LabelerConfig, cameras: dict, feats=None) -> dict[str, np.ndarray]:
+    """Pixel labels of every cue for one frame: H, G, Gn (no threshold), HG, and the camera
+    label of each teacher in ``cameras`` ({None | "H" | "G" | "HG": CameraLabeler}) as "C" or
+    "C|teacher"."""
     traj = fit_trajectory(frame, cfg)
     shape = (frame.height, frame.width)
     K, ext = frame.calib.K, frame.calib.extrinsics
@@ -55,22 +76,24 @@ def frame_cues(frame, cfg: LabelerConfig, camera, feats=None) -> dict[str, np.nd
         "G": point_pixel_label(traj, ll.gradient, ring, shape, K, ext),
         "Gn": ll_n.pixel,
     }
-    if camera is not None:
+    for teacher, camera in cameras.items():
         if feats is None:
             feats = camera.backbone.features(frame.image[None])[0]
-        lidar = ll.pixel if camera.needs_lidar else None
-        cues["C"] = camera.label_from_features(feats, traj.mask, shape, lidar=lidar).label
+        lidar = cues[teacher] if (teacher is not None and camera.needs_lidar) else None
+        key = "C" if teacher is None else f"C|{teacher}"
+        cues[key] = camera.label_from_features(feats, traj.mask, shape, lidar=lidar).label
     return cues
 
 
 def row_soft(cues: dict, parts: tuple[str, ...], cfg: LabelerConfig) -> np.ndarray:
     """The fused label of one row: at most one lidar cue (H, G, Gn or HG) and/or C, fused as
     the pipeline fuses its lidar and camera labels."""
-    lidar = [p for p in parts if p != "C"]
-    if len(lidar) > 1:
-        raise ValueError(f"parts: at most one lidar cue per row, got {parts}")
+    lidar = [p for p in parts if not _camera_part(p)]
+    cam = [p for p in parts if _camera_part(p)]
+    if len(lidar) > 1 or len(cam) > 1:
+        raise ValueError(f"parts: at most one lidar and one camera cue per row, got {parts}")
     l_lidar = cues[lidar[0]] if lidar else None
-    l_cam = cues["C"] if "C" in parts else None
+    l_cam = cues[cam[0]] if cam else None
     return fuse_lidar_camera(l_lidar, l_cam, unknown=0.0, mode=cfg.fusion_mode)
 
 
@@ -85,8 +108,11 @@ def run_ablation(seq, cfg: LabelerConfig | None = None, backbone=None, rows=ROWS
     from .camera.label import CameraLabeler
 
     cfg = cfg or seq.config
-    need_cam = any("C" in parts for _, parts, _ in rows)
-    camera = CameraLabeler(backbone, cfg) if need_cam else None
+    cameras: dict = {}
+    for teacher in camera_teachers(rows):
+        cameras[teacher] = CameraLabeler(backbone, cfg)
+        backbone = cameras[teacher].backbone  # one backbone for every camera
+    camera = next(iter(cameras.values()), None)
     counts = {name: Confusion(0, 0, 0) for name, _, _ in rows}
     n = 0
     bar = _bar(len(seq), progress)
@@ -96,7 +122,7 @@ def run_ablation(seq, cfg: LabelerConfig | None = None, backbone=None, rows=ROWS
         frames = [seq[i] for i in idx[start:start + batch]]
         feats = camera.backbone.features(np.stack([f.image for f in frames])) if camera else [None] * len(frames)
         for frame, f in zip(frames, feats):
-            cues = frame_cues(frame, cfg, camera, f)
+            cues = frame_cues(frame, cfg, cameras, f)
             bar.update(1)
             if frame.gt_mask is None:
                 continue

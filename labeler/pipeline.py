@@ -132,14 +132,14 @@ class Autolabeler:
         return False
 
     def _camera_lidar(self, frame, traj: Trajectory, ll: LidarLabels | None) -> np.ndarray | None:
-        """The lidar pixel label the camera learns from: always the H+G label (method step
-        10), whatever lidar cues are fused, so the camera cue is the same in every
-        combination (and in the ablation); reuses ``ll`` when it is that label."""
-        if self.camera is None or not self.camera.needs_lidar:
+        """The lidar pixel label the camera learns from: the label of the lidar cues that are
+        fused (H+G by default), None for the camera alone, so no cue enters that was not
+        asked for; reuses ``ll`` when given."""
+        if self.camera is None or not self.camera.needs_lidar or not self.lidar_components:
             return None
-        if ll is not None and tuple(ll.components) == ("height", "gradient"):
-            return ll.pixel
-        return lidar_labels(frame, traj, self.config, components=("height", "gradient")).pixel
+        if ll is None:
+            ll = lidar_labels(frame, traj, self.config, components=self.lidar_components)
+        return ll.pixel
 
     # ---------------------------------------------------------------------------------
     def label(self, frame) -> FrameLabels:

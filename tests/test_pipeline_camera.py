@@ -51,23 +51,38 @@ def test_ablation_camera_rows_are_the_autolabel_output(seq, backbone):
         assert (abl[name]["tp"], abl[name]["fp"], abl[name]["fn"]) == (c.tp, c.fp, c.fn), name
 
 
-def test_camera_learns_from_the_lidar_label_whatever_is_fused(seq, backbone):
+def test_camera_learns_only_from_the_lidar_cues_it_is_fused_with(seq, backbone):
+    from labeler.camera.label import CameraLabeler
+    from labeler.lidar import lidar_labels
+    from labeler.trajectory import fit_trajectory
+
     f = seq[0]
-    full = Autolabeler(seq.config, backbone=backbone).label(f)
-    cam_only = Autolabeler(seq.config, components=("camera",), crf=False, backbone=backbone).label(f)
-    cam_h = Autolabeler(seq.config, components=("camera", "height"), crf=False, backbone=backbone).label(f)
+    cfg = seq.config
+    full = Autolabeler(cfg, backbone=backbone).label(f)
+    cam_only = Autolabeler(cfg, components=("camera",), crf=False, backbone=backbone).label(f)
+    cam_h = Autolabeler(cfg, components=("camera", "height"), crf=False, backbone=backbone).label(f)
     assert full.prototype_source == "current"
-    np.testing.assert_array_equal(cam_only.camera, full.camera)
-    np.testing.assert_array_equal(cam_h.camera, full.camera)
+    traj = fit_trajectory(f, cfg)
+    feats = backbone.features(f.image[None])[0]
+    shape = (f.height, f.width)
+
+    def taught_by(lidar):
+        return CameraLabeler(backbone, cfg).label_from_features(feats, traj.mask, shape, lidar=lidar).label
+
+    # camera alone: no lidar at all (trajectory positives, top-row negatives)
+    np.testing.assert_allclose(cam_only.camera, taught_by(None), atol=1e-3)
+    # C+H: taught by the height label only; C+H+G: by the H+G label
+    h_pixel = lidar_labels(f, traj, cfg, components=("height",)).pixel
+    np.testing.assert_allclose(cam_h.camera, taught_by(h_pixel), atol=1e-3)
+    np.testing.assert_allclose(full.camera, taught_by(full.lidar), atol=1e-3)
+    # the teacher matters far more than float noise
+    assert np.abs(cam_only.camera - full.camera).max() > 0.1
+    assert np.abs(cam_h.camera - full.camera).max() > 0.1
     # the camera is not the lidar label: it labels beyond the lidar's reach too
     beyond = np.isnan(full.lidar)
     assert np.isfinite(full.camera[beyond]).all()
     assert (full.camera[beyond & f.gt_mask] > 0.5).mean() > 0.5
     assert (full.camera[beyond & ~f.gt_mask] < 0.5).mean() > 0.9
-    # without lidar negatives (top rows only) the label changes: the lidar label is used
-    top = Autolabeler(seq.config.replace(camera_negatives="top"), components=("camera",),
-                      crf=False, backbone=backbone).label(f)
-    assert not np.allclose(top.camera, full.camera)
 
 
 @pytest.fixture(scope="module")
@@ -85,10 +100,11 @@ def test_the_discriminant_beats_the_papers_prototype(scene, request, backbone):
     ious = {}
     for name, s, bb in (("discriminant", open_sequence(path), backbone),
                         ("prototype", open_sequence(path, overrides=PAPER), None)):
-        lab = Autolabeler(s.config, components=("camera",), crf=False, backbone=bb)
+        # the camera cue as the autolabel uses it (taught by H+G), scored on its own
+        lab = Autolabeler(s.config, crf=False, backbone=bb)
         total = Confusion(0, 0, 0)
         for f in s:
-            total = total + confusion(lab.label(f).mask, f.gt_mask)
+            total = total + confusion(np.nan_to_num(lab.label(f).camera, nan=0.0) > 0.5, f.gt_mask)
         ious[name] = total.scores()["iou"]
     assert ious["discriminant"] > 0.75 and ious["discriminant"] > ious["prototype"] + MARGIN[scene], ious
 
