@@ -96,11 +96,16 @@ class LabelerConfig:
         return from_mapping(overrides, base=self)
 
     def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        for k, v in d.items():
-            if isinstance(v, tuple):
-                d[k] = list(v)
-        return d
+        return plain_dict(self)
+
+
+def plain_dict(config) -> dict[str, Any]:
+    """A config dataclass as plain JSON-able values (lists, not tuples)."""
+    d = dataclasses.asdict(config)
+    for k, v in d.items():
+        if isinstance(v, tuple):
+            d[k] = list(v)
+    return d
 
 
 _POSITIVE = {

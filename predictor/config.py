@@ -13,7 +13,7 @@ import re
 from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
-from labeler.config import ConfigError
+from labeler.config import ConfigError, plain_dict
 
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
 
@@ -68,11 +68,7 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able values (lists, not tuples): what a checkpoint stores."""
-        d = dataclasses.asdict(self)
-        for k, v in d.items():
-            if isinstance(v, tuple):
-                d[k] = list(v)
-        return d
+        return plain_dict(self)
 
 
 _POSITIVE_INT = ("epochs", "batch_size", "height", "width")
