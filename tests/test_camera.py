@@ -29,7 +29,7 @@ from labeler.camera import (
 from labeler.camera import registry
 from labeler.config import LabelerConfig
 
-KITTI = Path("/work/shared/data/kitti-object-000114/000114_image.png")
+KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti-object-000114" / "000114_image.png"
 # KITTI 000114 (1242x375): the ego lane in front of the car, and open sky above the street.
 TRAJ_POLY = np.array([(380, 375), (900, 375), (690, 250), (575, 250)], np.int32)
 SKY = (slice(0, 60), slice(650, 800))

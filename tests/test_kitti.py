@@ -17,7 +17,7 @@ from labeler.layouts import kitti
 from labeler.lidar import lidar_labels
 from labeler.trajectory import RingStatus, fit_trajectory
 
-DATA = Path("/work/shared/data/kitti-object-000114")
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti-object-000114"
 pytestmark = pytest.mark.skipif(not (DATA / "000114.bin").exists(), reason="KITTI sample not present")
 
 LANE = (560, 680, 265, 330)  # u0, u1, v0, v1
