@@ -253,6 +253,9 @@ class Sequence:
     frame_names: list[str]
     loader: Callable[[int], Frame] = field(repr=False)
     config: "object | None" = None  # the effective LabelerConfig of this sequence
+    # Optional fast path: (image, gt_mask | None) of frame i without reading its scan.
+    image_loader: "Callable[[int], tuple[np.ndarray, np.ndarray | None]] | None" = field(
+        default=None, repr=False)
 
     def __len__(self) -> int:
         return len(self.frame_names)
@@ -261,6 +264,16 @@ class Sequence:
         if not -len(self) <= i < len(self):
             raise IndexError(f"sequence {self.name}: frame index {i} out of range")
         return self.loader(i % len(self))
+
+    def image_and_gt(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """Frame i's RGB image and ground truth (None if absent), without its scan when the
+        layout can: what training and evaluation need."""
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"sequence {self.name}: frame index {i} out of range")
+        if self.image_loader is not None:
+            return self.image_loader(i % len(self))
+        f = self.loader(i % len(self))
+        return f.image, f.gt_mask
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):

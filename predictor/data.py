@@ -186,16 +186,16 @@ class RoadDataset(Dataset):
         if name not in index:
             raise DataError(f"autolabel dir {d.dir}: frame {name} is not in its source {d.source_path}")
         try:
-            frame = seq[index[name]]
+            image, gt = seq.image_and_gt(index[name])  # no scan needed for training
             label = read_mask(d.label_path(name), what=f"label {name}")
         except (LayoutError, ValueError, OSError) as e:
             raise DataError(f"autolabel dir {d.dir}: frame {name}: {e}") from None
-        if label.shape != frame.image.shape[:2]:
+        if label.shape != image.shape[:2]:
             raise DataError(
-                f"autolabel dir {d.dir}: label {name} is {label.shape}, its image {frame.image.shape[:2]} "
+                f"autolabel dir {d.dir}: label {name} is {label.shape}, its image {image.shape[:2]} "
                 "(labels made with another crop?)"
             )
-        return frame.image, label, frame.gt_mask
+        return image, label, gt
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         image, label, gt = self.load(i)

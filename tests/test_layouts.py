@@ -292,3 +292,27 @@ def test_cli_help_lists_commands_and_info_reads(tmp_path):
     assert rep["checked"][0]["empty_rings"] == 1
     out = subprocess.run(exe + ["info", str(tmp_path)], capture_output=True, text=True, cwd=REPO)
     assert out.returncode == 2 and "not a sequence" in out.stderr
+
+
+def test_image_and_gt_skip_the_scan(tmp_path):
+    """Training reads images and ground truth only: it must not need (or read) the scans."""
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, size=(8, 8, 3), dtype=np.uint8)
+    gt = rng.random((8, 8)) > 0.5
+    with SequenceWriter(tmp_path / "n", "n", _calib(), _poses(5), n_rings=4) as w:
+        w.add("a", img, _scan(rng), 0, gt_mask=gt)
+    truth, _ = _write_winter(tmp_path / "w", "s", 2, rows=60)
+    (tmp_path / "n" / "scans" / "a.npz").unlink()
+    (tmp_path / "w" / "processed" / "s" / "data" / "scans" / "1.npy").unlink()
+    im, g = open_sequence(tmp_path / "n").image_and_gt(0)
+    np.testing.assert_array_equal(im, img)
+    np.testing.assert_array_equal(g, gt)
+    seq = open_sequence(tmp_path / "w", "s", overrides={"crop_start": 10, "crop_end": 50})
+    im, g = seq.image_and_gt(1)
+    np.testing.assert_array_equal(im, truth[1][0][10:50])
+    np.testing.assert_array_equal(g, truth[1][2][10:50])
+    np.testing.assert_array_equal(seq[0].image, seq.image_and_gt(0)[0])  # same as the full frame
+    with pytest.raises(LayoutError, match=r"1\.npy"):
+        seq[1]
+    with pytest.raises(IndexError):
+        seq.image_and_gt(2)

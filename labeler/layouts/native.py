@@ -226,13 +226,16 @@ def read_sequence(path: str | Path, overrides: Mapping | None = None) -> Sequenc
         if not 0 <= int(f["pose_id"]) < len(poses):
             raise LayoutError(f"{seq_dir / 'sequence.json'}: frame {f['name']} pose_id {f['pose_id']} outside poses.csv")
 
-    def load(i: int) -> Frame:
-        f = frames[i]
-        name = str(f["name"])
+    def image_and_gt(i: int):
+        name = names[i]
         image = atomic.read_png(seq_dir / "images" / f"{name}.png", what=f"frame {name} image")
-        scan = read_scan_npz(seq_dir / "scans" / f"{name}.npz", n_rings)
         gt_path = seq_dir / "gt" / f"{name}.png"
         gt = atomic.read_mask(gt_path, what=f"frame {name} gt") if gt_path.is_file() else None
-        return Frame(name, image, scan, poses[int(f["pose_id"]):], calib, origin, gt)
+        return image, gt
 
-    return Sequence(str(idx["name"]), names, load, cfg)
+    def load(i: int) -> Frame:
+        image, gt = image_and_gt(i)
+        scan = read_scan_npz(seq_dir / "scans" / f"{names[i]}.npz", n_rings)
+        return Frame(names[i], image, scan, poses[int(frames[i]["pose_id"]):], calib, origin, gt)
+
+    return Sequence(str(idx["name"]), names, load, cfg, image_loader=image_and_gt)

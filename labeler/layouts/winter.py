@@ -160,23 +160,27 @@ def read_sequence(root: str | Path, seq: str, overrides: Mapping | None = None) 
     origin = OriginPoints.from_config(cfg)
     labels = seq_dir / "labels"
 
-    def load(i: int) -> Frame:
+    def image_and_gt(i: int):
         name = names[i]
         bgr = atomic.read_png(data / "imgs" / f"{name}.png", rgb=False, what=f"frame {name} image")
         if bgr.ndim != 3:
             raise LayoutError(f"frame {name}: image must have 3 channels")
         rows = _crop_rows(bgr.shape[0], cfg, f"frame {name} image")
         image = np.ascontiguousarray(bgr[rows, :, ::-1] if rows else bgr[:, :, ::-1])
-        scan = read_winter_scan(data / "scans" / f"{name}.npy")
         gt = None
         gt_path = labels / f"{name}.png"
         if gt_path.is_file():
             gt = atomic.read_mask(gt_path, what=f"frame {name} label")
             if rows and gt.shape[0] == bgr.shape[0]:
                 gt = gt[rows]
-        return Frame(name, image, scan, poses[int(pose_ids[i]):], calib, origin, gt)
+        return image, gt
 
-    return Sequence(str(seq), names, load, cfg)
+    def load(i: int) -> Frame:
+        image, gt = image_and_gt(i)
+        scan = read_winter_scan(data / "scans" / f"{names[i]}.npy")
+        return Frame(names[i], image, scan, poses[int(pose_ids[i]):], calib, origin, gt)
+
+    return Sequence(str(seq), names, load, cfg, image_loader=image_and_gt)
 
 
 def write_sequence(root: str | Path, seq: str, sequence: Sequence) -> None:
