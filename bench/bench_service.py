@@ -36,39 +36,10 @@ REPO = Path(__file__).resolve().parent.parent
 
 def contract_model(path: Path, h: int = 400, w: int = 1224, threshold: float = 0.5) -> Path:
     """A torch-free model that follows the ONNX contract (uint8 NHWC in, probability + mask out)."""
-    import onnx
-    from onnx import TensorProto, helper
+    from export.contract import reference_model
 
-    nodes = [
-        helper.make_node("Cast", ["image"], ["x"], to=TensorProto.FLOAT),
-        helper.make_node("Mul", ["x", "w"], ["xw"]),
-        helper.make_node("ReduceSum", ["xw", "axes"], ["s"], keepdims=0),
-        helper.make_node("Div", ["s", "k255"], ["probability"]),
-        helper.make_node("Greater", ["probability", "thr"], ["b"]),
-        helper.make_node("Cast", ["b"], ["mask"], to=TensorProto.UINT8),
-    ]
-    inits = [
-        helper.make_tensor("w", TensorProto.FLOAT, [3], [0.6, 0.3, 0.1]),
-        helper.make_tensor("axes", TensorProto.INT64, [1], [3]),
-        helper.make_tensor("k255", TensorProto.FLOAT, [], [255.0]),
-        helper.make_tensor("thr", TensorProto.FLOAT, [], [threshold]),
-    ]
-    graph = helper.make_graph(
-        nodes, "bench_contract",
-        [helper.make_tensor_value_info("image", TensorProto.UINT8, ["N", h, w, 3])],
-        [helper.make_tensor_value_info("probability", TensorProto.FLOAT, ["N", h, w]),
-         helper.make_tensor_value_info("mask", TensorProto.UINT8, ["N", h, w])],
-        initializer=inits,
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    helper.set_model_props(model, {
-        "roadtrace.input_height": str(h), "roadtrace.input_width": str(w), "roadtrace.color_order": "RGB",
-        "roadtrace.layout": "NHWC", "roadtrace.threshold": str(threshold), "roadtrace.arch": "bench-weighted-sum",
-        "roadtrace.trained_on": "[]", "roadtrace.precision": "fp32", "roadtrace.version": "bench",
-    })
-    onnx.save(model, str(path))
-    return path
+    return reference_model(path, h, w, threshold, arch="bench-weighted-sum",
+                           props={"roadtrace.version": "bench"})
 
 
 def rss_kib(pid: int) -> int:

@@ -12,9 +12,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import onnx
 import pytest
-from onnx import TensorProto, helper
+
+from export.contract import reference_model
 
 REPO = Path(__file__).resolve().parent.parent
 H, W = 64, 96
@@ -23,44 +23,12 @@ WEIGHTS = (0.6, 0.3, 0.1)  # R, G, B: a colour-order mistake changes the masks
 
 def make_contract_model(path: Path, h: int = H, w: int = W, threshold: float = 0.5,
                         batch: str | int = "N", props: dict | None = None) -> Path:
-    """image uint8 [N,H,W,3] -> Cast -> x * (.6,.3,.1) -> ReduceSum(ch) / 255 -> probability;
-    probability > threshold -> Cast uint8 -> mask.  Follows docs/CONTRACTS.md."""
-    nodes = [
-        helper.make_node("Cast", ["image"], ["x"], to=TensorProto.FLOAT),
-        helper.make_node("Mul", ["x", "w"], ["xw"]),
-        helper.make_node("ReduceSum", ["xw", "axes"], ["s"], keepdims=0),
-        helper.make_node("Div", ["s", "k255"], ["probability"]),
-        helper.make_node("Greater", ["probability", "thr"], ["b"]),
-        helper.make_node("Cast", ["b"], ["mask"], to=TensorProto.UINT8),
-    ]
-    inits = [
-        helper.make_tensor("w", TensorProto.FLOAT, [3], list(WEIGHTS)),
-        helper.make_tensor("axes", TensorProto.INT64, [1], [3]),
-        helper.make_tensor("k255", TensorProto.FLOAT, [], [255.0]),
-        helper.make_tensor("thr", TensorProto.FLOAT, [], [threshold]),
-    ]
-    graph = helper.make_graph(
-        nodes, "road_contract_test",
-        [helper.make_tensor_value_info("image", TensorProto.UINT8, [batch, h, w, 3])],
-        [helper.make_tensor_value_info("probability", TensorProto.FLOAT, [batch, h, w]),
-         helper.make_tensor_value_info("mask", TensorProto.UINT8, [batch, h, w])],
-        initializer=inits,
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    meta = {
-        "roadtrace.input_height": str(h), "roadtrace.input_width": str(w),
-        "roadtrace.color_order": "RGB", "roadtrace.layout": "NHWC",
-        "roadtrace.threshold": str(threshold), "roadtrace.arch": "weighted-sum-test",
-        "roadtrace.trained_on": json.dumps(["synthetic/a", "synthetic/b"]),
-        "roadtrace.precision": "fp32", "roadtrace.version": "test-1",
-    }
+    """The reference contract model (export.contract) with the tests' metadata."""
+    meta = {"roadtrace.trained_on": json.dumps(["synthetic/a", "synthetic/b"]),
+            "roadtrace.version": "test-1"}
     meta.update(props or {})
-    helper.set_model_props(model, {k: v for k, v in meta.items() if v is not None})
-    onnx.checker.check_model(model)
-    path = Path(path)
-    onnx.save(model, str(path))
-    return path
+    return reference_model(path, h, w, threshold, batch, meta, arch="weighted-sum-test",
+                           weights=WEIGHTS)
 
 
 def direct(model_path: Path, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

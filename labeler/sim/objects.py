@@ -147,12 +147,8 @@ class Poly(Prim):
         return t, n_world, ab, face
 
 
-@dataclass
-class Cylinder(Prim):
-    xy: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    radius: float = 0.1
-    z0: float = 0.0
-    z1: float = 1.0
+class _Upright:
+    """Bounds of a solid standing on the disc (xy, radius) between heights z0 and z1."""
 
     def corners(self) -> np.ndarray:
         r = self.radius
@@ -164,6 +160,14 @@ class Cylinder(Prim):
         c = self.corners()
         m = c.mean(0)
         return m, float(np.linalg.norm(c - m, axis=1).max())
+
+
+@dataclass
+class Cylinder(_Upright, Prim):
+    xy: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    radius: float = 0.1
+    z0: float = 0.0
+    z1: float = 1.0
 
     def intersect(self, o: np.ndarray, d: np.ndarray):
         ox, oy = o[0] - self.xy[0], o[1] - self.xy[1]
@@ -192,22 +196,11 @@ class Cylinder(Prim):
 
 
 @dataclass
-class Cone(Prim):
+class Cone(_Upright, Prim):
     xy: np.ndarray = field(default_factory=lambda: np.zeros(2))
     radius: float = 1.0  # at z0
     z0: float = 0.0
     z1: float = 5.0  # apex
-
-    def corners(self) -> np.ndarray:
-        r = self.radius
-        return np.array(
-            [[self.xy[0] + a, self.xy[1] + b, z] for a in (-r, r) for b in (-r, r) for z in (self.z0, self.z1)]
-        )
-
-    def bounding_sphere(self) -> tuple[np.ndarray, float]:
-        c = self.corners()
-        m = c.mean(0)
-        return m, float(np.linalg.norm(c - m, axis=1).max())
 
     def intersect(self, o: np.ndarray, d: np.ndarray):
         k2 = (self.radius / (self.z1 - self.z0)) ** 2
