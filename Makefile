@@ -27,7 +27,7 @@ bench: $(STAMP)
 	$(BIN)/python -m bench
 
 proto: $(STAMP)
-	$(BIN)/python -m service.codegen --force
+	$(BIN)/python proto/build.py .
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) build *.egg-info

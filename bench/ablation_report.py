@@ -19,9 +19,9 @@ def main(argv=None) -> int:
         return 2
     import torch
 
-    from labeler.ablation import run_ablation
-    from labeler.layouts import open_sequence
-    from labeler.metrics import scores
+    from roadtrace.labeler.ablation import run_ablation
+    from roadtrace.labeler.layouts import open_sequence
+    from roadtrace.labeler.metrics import scores
 
     torch.set_num_threads(2)
     out = Path(args[0])

@@ -2,7 +2,7 @@
 
     python -m bench.bench_autolabel [--frames 2] [--json FILE]
 
-Frames come from ``labeler.sim`` (countryside and suburb, seeds not used for tuning). Each
+Frames come from ``roadtrace.datasets.synthetic`` (countryside and suburb, seeds not used for tuning). Each
 frame is labelled by the real ``Autolabeler``; the stages are its own timings. The target is
 the whole autolabel *except the backbone forward* in at most 0.5 s. The CRF is then run on the
 same fused labels at full resolution and in the fast mode; the IoU of each against ground
@@ -26,7 +26,7 @@ TARGET_S = 0.5
 
 
 def frames(n: int):
-    from labeler.sim.scene import Synthesizer
+    from roadtrace.datasets.synthetic.scene import Synthesizer
 
     out = []
     for scene, seed in (("countryside", 901), ("suburb", 902)):
@@ -45,10 +45,10 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
-    from labeler.config import LabelerConfig
-    from labeler.crf import binary_label
-    from labeler.metrics import Confusion, confusion
-    from labeler.pipeline import Autolabeler
+    from roadtrace.labeler.config import LabelerConfig
+    from roadtrace.labeler.crf import binary_label
+    from roadtrace.labeler.metrics import Confusion, confusion
+    from roadtrace.labeler.pipeline import Autolabeler
 
     cfg = LabelerConfig()
     lab = Autolabeler(cfg)

@@ -72,7 +72,7 @@ def timed(fn, repeat, warmup=True):
 
 
 def iou(a, b):
-    from labeler.metrics import confusion, scores
+    from roadtrace.labeler.metrics import confusion, scores
 
     c = confusion(a, b)
     return scores(c.tp, c.fp, c.fn)["iou"]
@@ -90,10 +90,10 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(args.threads)
-    from labeler.camera import CameraLabeler, create_backbone
-    from labeler.config import LabelerConfig
-    from labeler.crf import FAST_SCALE, CRFParams, crf_marginal, threshold_label
-    from labeler.fusion import fuse_lidar_camera
+    from roadtrace.labeler.camera import CameraLabeler, create_backbone
+    from roadtrace.labeler.config import LabelerConfig
+    from roadtrace.labeler.crf import FAST_SCALE, CRFParams, crf_marginal, threshold_label
+    from roadtrace.labeler.fusion import fuse_lidar_camera
 
     cfg = LabelerConfig()
     img, traj, road = scene()

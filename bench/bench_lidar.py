@@ -5,7 +5,7 @@
 Frames: a flat road between snow banks seen by a VLP-32C-like lidar (32 rings, the VLP-32C
 elevations, a full turn of returns per ring: ground, banks, buildings and sky dome) at
 0.2 deg azimuth steps (1800 points per ring) and at 0.1 deg (3600 points per ring, ~900
-per ring after the 90-degree field of view), with a 1224x400 camera; plus ``labeler.sim``
+per ring after the 90-degree field of view), with a 1224x400 camera; plus ``roadtrace.datasets.synthetic``
 scenes when that package is importable.  Target: trajectory + both labels + pixel label
 <= 30 ms per frame on one core.
 
@@ -30,11 +30,11 @@ import time  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from labeler.config import LabelerConfig  # noqa: E402
-from labeler.frame import Calibration, Frame, OriginPoints, PoseStream, Scan  # noqa: E402
-from labeler.geometry import latlon_to_utm, utm_to_latlon  # noqa: E402
-from labeler.lidar import lidar_labels  # noqa: E402
-from labeler.trajectory import fit_trajectory  # noqa: E402
+from roadtrace.labeler.config import LabelerConfig  # noqa: E402
+from roadtrace.labeler.frame import Calibration, Frame, OriginPoints, PoseStream, Scan  # noqa: E402
+from roadtrace.labeler.geometry import latlon_to_utm, utm_to_latlon  # noqa: E402
+from roadtrace.labeler.lidar import lidar_labels  # noqa: E402
+from roadtrace.labeler.trajectory import fit_trajectory  # noqa: E402
 
 TARGET_MS = 30.0
 VLP32C = (-25.0, -15.639, -11.31, -8.843, -7.254, -6.148, -5.333, -4.667, -4.0, -3.667,
@@ -90,7 +90,7 @@ def synthetic_frame(az_step: float = 0.2, seed: int = 0) -> Frame:
 
 def sim_frames(n: int) -> list[Frame]:
     try:
-        from labeler.sim.scene import Synthesizer
+        from roadtrace.datasets.synthetic.scene import Synthesizer
     except ImportError:
         return []
     out = []

@@ -39,9 +39,9 @@ def bench_arch(arch: str, height: int, width: int, iters: int, warmup: int, thre
     import onnxruntime as ort
     import torch
 
-    from export.onnx_export import torch_to_onnx
-    from export.verify import synthetic_frames
-    from predictor.models import ContractSegmenter, build_segmenter
+    from roadtrace.export.onnx_export import torch_to_onnx
+    from roadtrace.export.verify import synthetic_frames
+    from roadtrace.predictor.models import ContractSegmenter, build_segmenter
 
     torch.manual_seed(0)
     module = ContractSegmenter(build_segmenter(arch)).eval()
@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     import onnxruntime as ort
     import torch
 
-    from predictor.models import ARCHS
+    from roadtrace.predictor.models import ARCHS
 
     ap = argparse.ArgumentParser(prog="python -m bench.bench_predictor", description=__doc__.splitlines()[0])
     ap.add_argument("--archs", nargs="+", default=list(ARCHS), choices=list(ARCHS))

@@ -36,7 +36,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 def contract_model(path: Path, h: int = 400, w: int = 1224, threshold: float = 0.5) -> Path:
     """A torch-free model that follows the ONNX contract (uint8 NHWC in, probability + mask out)."""
-    from export.contract import reference_model
+    from roadtrace.export.contract import reference_model
 
     return reference_model(path, h, w, threshold, arch="bench-weighted-sum",
                            props={"roadtrace.version": "bench"})
@@ -84,7 +84,7 @@ def _start_server(model: Path, threads: int, workers: int):
 
 
 def _throughput(target: str, img: np.ndarray, clients: int, seconds: float) -> float:
-    from service.client import SegmentClient
+    from roadtrace.service.client import SegmentClient
 
     counts = [0] * clients
     errors: list[str] = []
@@ -120,7 +120,7 @@ def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, m
     import cv2
     import onnxruntime as ort
 
-    from service.client import SegmentClient, segment_request
+    from roadtrace.service.client import SegmentClient, segment_request
 
     tmp = None
     if model is None:

@@ -8,10 +8,10 @@ soft label. The fast mode must stay within 0.2 IoU points of the full CRF.
 import sys
 import time, numpy as np, torch, cv2
 torch.set_num_threads(1); cv2.setNumThreads(1)
-from labeler.layouts import open_sequence
-from labeler.pipeline import Autolabeler
-from labeler.crf import binary_label
-from labeler.metrics import Confusion, confusion
+from roadtrace.labeler.layouts import open_sequence
+from roadtrace.labeler.pipeline import Autolabeler
+from roadtrace.labeler.crf import binary_label
+from roadtrace.labeler.metrics import Confusion, confusion
 modes=[("full",None),("fast",0.3),("fast",0.4),("fast",0.5)]
 conf={m:Confusion(0,0,0) for m in modes}; tms={m:[] for m in modes}
 for d in sys.argv[1:]:

@@ -56,8 +56,8 @@ def config_from_args(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from labeler.config import ConfigError
-    from predictor.checkpoint import CheckpointError
+    from roadtrace.labeler.config import ConfigError
+    from roadtrace.predictor.checkpoint import CheckpointError
 
     from .onnx_export import export_checkpoint
     from .quantize import QuantizationError
@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     text = json.dumps(report, indent=2)
     if args.report:
-        from labeler.layouts import atomic
+        from roadtrace.core import atomic
 
         atomic.write_text(args.report, text + "\n")
     print(text)

@@ -31,8 +31,8 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from predictor.checkpoint import load_checkpoint, model_from_checkpoint, threshold_of, trained_on_names
-from predictor.models import ContractSegmenter, RoadSegmenter
+from roadtrace.predictor.checkpoint import load_checkpoint, model_from_checkpoint, threshold_of, trained_on_names
+from roadtrace.predictor.models import ContractSegmenter, RoadSegmenter
 
 from .config import ExportConfig
 from .quantize import quantize_int8

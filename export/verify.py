@@ -20,7 +20,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from predictor.imageops import resize_image
+from roadtrace.predictor.imageops import resize_image
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 
@@ -40,8 +40,8 @@ def _spread(n_total: int, n: int) -> list[int]:
 
 def load_frames(path: str | Path, n: int, height: int, width: int, seq: str | None = None) -> np.ndarray:
     """Up to ``n`` frames spread over ``path``, resized to (height, width): uint8 (n, H, W, 3)."""
-    from labeler.layouts import LayoutError, open_sequence
-    from labeler.layouts.atomic import read_png
+    from roadtrace.labeler.layouts import LayoutError, open_sequence
+    from roadtrace.core.atomic import read_png
 
     p = Path(path)
     if not p.exists():

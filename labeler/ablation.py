@@ -159,7 +159,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from .config import ConfigError, from_mapping, read_params
-    from .layouts import LayoutError, atomic, open_sequence
+    from roadtrace.core import atomic
+    from .layouts import LayoutError, open_sequence
 
     try:
         overrides = read_params(args.params) if args.params else {}

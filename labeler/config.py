@@ -165,7 +165,7 @@ def _validate_camera(cfg: LabelerConfig) -> None:
     if len(set(layers)) != len(layers):
         raise ConfigError(f"features_layers: a stage is named twice in {list(layers)}")
     if cfg.features == "efficientnet-lite0":
-        from labeler.camera.efficientnet import STAGE_NAMES
+        from roadtrace.labeler.camera.efficientnet import STAGE_NAMES
 
         bad = [x for x in layers if x not in STAGE_NAMES]
         if bad:

@@ -143,7 +143,7 @@ def binary_label(image: np.ndarray, label: np.ndarray, config=None, crf: bool | 
     config has them, then ``"fast"`` at ``FAST_SCALE``.
     """
     if config is None:
-        from labeler.config import LabelerConfig
+        from roadtrace.labeler.config import LabelerConfig
 
         config = LabelerConfig()
     use_crf = config.crf if crf is None else bool(crf)

@@ -33,7 +33,8 @@ from typing import Mapping, Sequence as _Seq
 import numpy as np
 
 from .config import LabelerConfig
-from .layouts import atomic, open_sequence
+from roadtrace.core import atomic
+from .layouts import open_sequence
 
 ALL_COMPONENTS = ("camera", "height", "gradient")
 SUBDIRS = ("labels", "soft", "overlays")

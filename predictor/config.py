@@ -13,7 +13,7 @@ import re
 from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
-from labeler.config import ConfigError, plain_dict
+from roadtrace.labeler.config import ConfigError, plain_dict
 
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
 

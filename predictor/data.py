@@ -22,8 +22,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from labeler.layouts import LayoutError, open_sequence
-from labeler.layouts.atomic import read_mask
+from roadtrace.labeler.layouts import LayoutError, open_sequence
+from roadtrace.core.atomic import read_mask
 
 from .augment import Augmenter
 from .imageops import resize_image, resize_mask

@@ -24,7 +24,8 @@ from typing import Any, Iterable, Mapping, Protocol
 import cv2
 import numpy as np
 
-from labeler.layouts import LayoutError, atomic, open_sequence
+from roadtrace.core import atomic
+from roadtrace.labeler.layouts import LayoutError, open_sequence
 
 from .imageops import resize_image
 

@@ -24,8 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-from labeler.config import ConfigError
-from labeler.layouts import atomic
+from roadtrace.labeler.config import ConfigError
+from roadtrace.core import atomic
 
 from .augment import Augmenter
 from .checkpoint import CheckpointError, load_checkpoint, make_checkpoint, save_checkpoint

@@ -12,16 +12,16 @@ import sys
 
 # name -> (module, one-line help).  Order is the order of ``roadtrace --help``.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "synth": ("labeler.sim.cli", "write a synthetic winter sequence with ground truth"),
-    "info": ("labeler.layouts.cli", "load a sequence (native, winter or KITTI) and report on it"),
-    "autolabel": ("labeler.runner_cli", "autolabel a sequence: labels, soft labels, overlays"),
-    "evaluate": ("labeler.metrics_cli", "score predicted masks against ground truth"),
-    "ablation": ("labeler.ablation", "the paper's Table 1 on a sequence"),
-    "train": ("predictor.train_cli", "train a road segmenter on autolabels"),
-    "predict": ("predictor.predict_cli", "predict road masks with a checkpoint or ONNX file"),
-    "export-onnx": ("export.cli", "export a trained checkpoint to a verified ONNX file"),
-    "serve": ("service.cli", "run a gRPC service (segment | autolabel)"),
-    "client": ("service.client_cli", "call a running service (segment | autolabel)"),
+    "synth": ("roadtrace.datasets.synthetic.cli", "write a synthetic winter sequence with ground truth"),
+    "info": ("roadtrace.labeler.layouts.cli", "load a sequence (native, winter or KITTI) and report on it"),
+    "autolabel": ("roadtrace.labeler.runner_cli", "autolabel a sequence: labels, soft labels, overlays"),
+    "evaluate": ("roadtrace.labeler.metrics_cli", "score predicted masks against ground truth"),
+    "ablation": ("roadtrace.labeler.ablation", "the paper's Table 1 on a sequence"),
+    "train": ("roadtrace.predictor.train_cli", "train a road segmenter on autolabels"),
+    "predict": ("roadtrace.predictor.predict_cli", "predict road masks with a checkpoint or ONNX file"),
+    "export-onnx": ("roadtrace.export.cli", "export a trained checkpoint to a verified ONNX file"),
+    "serve": ("roadtrace.service.cli", "run a gRPC service (segment | autolabel)"),
+    "client": ("roadtrace.service.client_cli", "call a running service (segment | autolabel)"),
     "demo": ("roadtrace.demo", "the main job end to end on generated data"),
 }
 

@@ -96,9 +96,10 @@ def _stream_heldout(target: str, seqs: list[Path], out: Path) -> dict:
     """Stream held-out frames through SegmentStream; unary Segment for latency."""
     import numpy as np
 
-    from labeler.layouts import atomic, open_sequence
-    from labeler.metrics import Confusion, confusion
-    from service.client import SegmentClient
+    from roadtrace.core import atomic
+    from roadtrace.labeler.layouts import open_sequence
+    from roadtrace.labeler.metrics import Confusion, confusion
+    from roadtrace.service.client import SegmentClient
 
     total = Confusion(0, 0, 0)
     lat = []
@@ -173,12 +174,12 @@ def run(args) -> int:
     _step(5, "export to ONNX (verified against torch)")
     model = out / "model.onnx"
     _run(["export-onnx", str(run_dir / "best.pt"), "--out", str(model),
-          "--verify-data", str(data / "heldout-suburb")], log=out / "export.json")
+          "--verify-data", str(data / "heldout-suburb")], log=out / "roadtrace.export.json")
 
     _step(6, "start the segment service and stream the held-out frames through it")
     port = _free_port()
     target = f"127.0.0.1:{port}"
-    log = open(out / "service.log", "w")
+    log = open(out / "roadtrace.service.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "roadtrace.cli", "serve", "segment", "--model", str(model),
                              "--port", str(port)], stdout=log, stderr=subprocess.STDOUT, env=_env())
     try:

@@ -21,17 +21,17 @@ import grpc
 import numpy as np
 from google.protobuf import json_format
 
-from labeler.config import ConfigError, LabelerConfig, from_mapping, load_params
-from labeler.frame import Calibration, Frame, FrameError, OriginPoints, PoseStream, Scan
+from roadtrace.labeler.config import ConfigError, LabelerConfig, from_mapping, load_params
+from roadtrace.labeler.frame import Calibration, Frame, FrameError, OriginPoints, PoseStream, Scan
 
-from . import codec, codegen
+from . import codec, protos
 from .codec import InputError, TooLarge
 from .config import SERVER_KEYS, ServiceConfig
 from .config import ConfigError as ServiceConfigError
 from .rpc import Stats, abort_input, check_deadline, enum_value
 
-pb = codegen.load("autolabel_pb2")
-pb_grpc = codegen.load("autolabel_pb2_grpc")
+pb = protos.load("autolabel_pb2")
+pb_grpc = protos.load("autolabel_pb2_grpc")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Autolabel"].full_name
 _NAME = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9._-]{0,127}$")
 _ENCODINGS = (codec.MASK_ENCODING_PNG, codec.MASK_ENCODING_RAW)
@@ -44,7 +44,7 @@ def pipeline_factory(components: tuple[str, ...], crf: bool = True) -> Factory:
     """The real pipeline, imported on first use (it brings torch); as ``roadtrace autolabel``."""
 
     def make(cfg: LabelerConfig):
-        from labeler.pipeline import Autolabeler
+        from roadtrace.labeler.pipeline import Autolabeler
 
         return Autolabeler(cfg, components=tuple(components), crf=crf)
 
@@ -55,14 +55,14 @@ def check_pipeline(cfg: LabelerConfig, components: tuple[str, ...]) -> None:
     """Fail at start-up, not on every call: the pipeline and the configured backbone exist."""
     if "camera" in components:
         try:
-            from labeler.camera.registry import list_backbones
+            from roadtrace.labeler.camera.registry import list_backbones
 
             known = list_backbones()
         except ImportError as e:
             raise ServiceConfigError(f"features: the camera backbones cannot be imported ({e})") from None
         if cfg.features not in known:
             raise ServiceConfigError(f"features: unknown backbone {cfg.features!r} (known: {', '.join(known)})")
-    if importlib.util.find_spec("labeler.pipeline") is None:
+    if importlib.util.find_spec("roadtrace.labeler.pipeline") is None:
         raise ServiceConfigError("components: the labeler pipeline (labeler.pipeline) is not installed")
 
 

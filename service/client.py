@@ -17,11 +17,11 @@ from typing import Iterable, Iterator, Mapping
 import grpc
 import numpy as np
 
-from . import codec, codegen
+from . import codec, protos
 from .config import MiB, SERVER_KEYS
 
-seg_pb = codegen.load("segmentation_pb2")
-seg_grpc = codegen.load("segmentation_pb2_grpc")
+seg_pb = protos.load("segmentation_pb2")
+seg_grpc = protos.load("segmentation_pb2_grpc")
 
 
 class _Client:
@@ -176,8 +176,8 @@ def params_of(config) -> dict:
 class AutolabelClient(_Client):
     def __init__(self, target: str, **kw):
         super().__init__(target, **kw)
-        self.pb = codegen.load("autolabel_pb2")
-        self.stub = codegen.load("autolabel_pb2_grpc").AutolabelStub(self.channel)
+        self.pb = protos.load("autolabel_pb2")
+        self.stub = protos.load("autolabel_pb2_grpc").AutolabelStub(self.channel)
 
     def _header_parts(self, first, params: Mapping | None, raw: bool):
         from google.protobuf import struct_pb2

@@ -41,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _write(path: Path, data: bytes) -> None:
-    from labeler.layouts.atomic import write_bytes
+    from roadtrace.core.atomic import write_bytes
 
     write_bytes(path, data)
 
@@ -84,7 +84,7 @@ def _segment(args) -> int:
 def _read_params(path: Path | None) -> dict | None:
     if path is None:
         return None
-    from labeler.config import from_mapping
+    from roadtrace.labeler.config import from_mapping
 
     text = path.read_text()
     if path.suffix.lower() == ".json":
@@ -101,8 +101,8 @@ def _read_params(path: Path | None) -> dict | None:
 def _autolabel(args) -> int:
     import grpc
 
-    from labeler.config import ConfigError as LabelerConfigError
-    from labeler.layouts import open_sequence
+    from roadtrace.labeler.config import ConfigError as LabelerConfigError
+    from roadtrace.labeler.layouts import open_sequence
 
     from . import codec
     from .client import AutolabelClient, params_of

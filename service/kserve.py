@@ -15,7 +15,7 @@ from typing import Callable
 import grpc
 import numpy as np
 
-from . import codegen
+from . import protos
 from .codec import InputError, TooLarge
 from .config import ServiceConfig
 from .model import Segmenter
@@ -48,7 +48,7 @@ class KServeServicer:
         self.config = config or ServiceConfig()
         self.name = self.config.kserve_model_name
         self.ready = ready
-        self.m = codegen.kserve_messages()
+        self.m = protos.kserve_messages()
         self.stats = Stats("infers", "rejected")
 
     # ------------------------------------------------------------------------ health, metadata
@@ -183,11 +183,11 @@ class KServeServicer:
 
 def add_to_server(servicer: KServeServicer, server: grpc.Server) -> str:
     """Register every method of the proto's service that the servicer implements."""
-    pool = codegen.kserve_pool()
+    pool = protos.kserve_pool()
     from google.protobuf import message_factory
 
     handlers = {}
-    for method in codegen.kserve_service_descriptor().methods:
+    for method in protos.kserve_service_descriptor().methods:
         fn = getattr(servicer, method.name, None)
         if fn is None:
             continue

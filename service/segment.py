@@ -7,14 +7,14 @@ from typing import Callable
 import grpc
 import numpy as np
 
-from . import codec, codegen
+from . import codec, protos
 from .codec import InputError
 from .config import ServiceConfig
 from .model import Segmenter
 from .rpc import Stats, abort_input, check_deadline, enum_value
 
-pb = codegen.load("segmentation_pb2")
-pb_grpc = codegen.load("segmentation_pb2_grpc")
+pb = protos.load("segmentation_pb2")
+pb_grpc = protos.load("segmentation_pb2_grpc")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["RoadSegmentation"].full_name
 _ENCODINGS = (codec.MASK_ENCODING_PNG, codec.MASK_ENCODING_RAW)
 log = logging.getLogger(__name__)

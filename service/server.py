@@ -17,7 +17,7 @@ from typing import Callable
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
-from . import codegen
+from . import protos
 from .config import ConfigError, ServiceConfig
 
 HEALTH = health.SERVICE_NAME
@@ -121,7 +121,7 @@ def reflection_pool(service_names: list[str]):
         added.add(fd.name)
 
     for name in service_names:
-        src = codegen.kserve_pool() if name.startswith("inference.") else default
+        src = protos.kserve_pool() if name.startswith("inference.") else default
         add(src.FindServiceByName(name).file)
     return pool
 

@@ -9,7 +9,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 
 
 def synthesize(out, scene: str, frames: int, seed: int, width: int = 408, height: int = 136):
-    from labeler.sim.scene import Synthesizer
+    from roadtrace.datasets.synthetic.scene import Synthesizer
 
     Synthesizer(scene, frames=frames, seed=seed, width=width, height=height).write(str(out))
     return out

@@ -13,8 +13,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from labeler.frame import Calibration, PoseStream, Scan
-from labeler.layouts.native import SequenceWriter
+from roadtrace.labeler.frame import Calibration, PoseStream, Scan
+from roadtrace.labeler.layouts.native import SequenceWriter
 
 
 def road_polygon(h: int, w: int, shift: float, width: float) -> np.ndarray:
@@ -69,7 +69,7 @@ def make_native_sequence(out: Path, name: str, n_frames: int, h: int = 80, w: in
 def make_autolabel_dir(out: Path, seq_dir: Path, far_rows_missing: int = 0) -> Path:
     """An autolabel output dir for ``seq_dir``: manifest.json + labels/ (= the ground truth,
     minus the ``far_rows_missing`` rows nearest the horizon)."""
-    from labeler.layouts import open_sequence
+    from roadtrace.labeler.layouts import open_sequence
 
     seq = open_sequence(seq_dir)
     (out / "labels").mkdir(parents=True, exist_ok=True)
@@ -109,8 +109,8 @@ def trained_run(root: Path, epochs: int = 3) -> dict:
     if key not in _RUNS:
         import torch
 
-        from predictor.config import TrainConfig
-        from predictor.train import train
+        from roadtrace.predictor.config import TrainConfig
+        from roadtrace.predictor.train import train
 
         torch.set_num_threads(2)
         dirs = make_dataset(Path(root), n_seqs=2, n_frames=10)

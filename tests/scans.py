@@ -10,9 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from labeler.config import LabelerConfig
-from labeler.frame import Calibration, Frame, OriginPoints, PoseStream, Scan
-from labeler.geometry import latlon_to_utm, utm_to_latlon
+from roadtrace.labeler.config import LabelerConfig
+from roadtrace.labeler.frame import Calibration, Frame, OriginPoints, PoseStream, Scan
+from roadtrace.labeler.geometry import latlon_to_utm, utm_to_latlon
 
 LAT0, LON0 = 60.18, 24.83
 LIDAR_HEIGHT = 2.1

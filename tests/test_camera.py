@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from labeler.camera import (
+from roadtrace.labeler.camera import (
     Backbone,
     BackboneError,
     CameraLabeler,
@@ -26,10 +26,10 @@ from labeler.camera import (
     trajectory_patches,
     upsample_patch_label,
 )
-from labeler.camera import registry
-from labeler.config import LabelerConfig
+from roadtrace.labeler.camera import registry
+from roadtrace.labeler.config import LabelerConfig
 
-KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti-object-000114" / "000114_image.png"
+KITTI = Path(__file__).resolve().parent / "data" / "kitti-object-000114" / "000114_image.png"
 # KITTI 000114 (1242x375): the ego lane in front of the car, and open sky above the street.
 TRAJ_POLY = np.array([(380, 375), (900, 375), (690, 250), (575, 250)], np.int32)
 SKY = (slice(0, 60), slice(650, 800))
@@ -321,7 +321,7 @@ def test_dinov2_checkpoint_errors_name_the_path(tmp_path):
     torch.save({"conv1.weight": torch.zeros(3, 3, 3, 3)}, foreign)
     with pytest.raises(BackboneError, match=f"{foreign}: not a DINOv2 ViT checkpoint"):
         create_backbone("dinov2", checkpoint=foreign, device="cpu")
-    from labeler.camera.efficientnet import default_checkpoint
+    from roadtrace.labeler.camera.efficientnet import default_checkpoint
 
     with pytest.raises(BackboneError, match="not a DINOv2 ViT checkpoint"):
         create_backbone("dinov2", checkpoint=default_checkpoint(), device="cpu")
@@ -446,14 +446,14 @@ def test_alternative_scorings_separate_road_from_background(scoring):
 
 
 # --------------------------------------------------------------------------- discriminant
-from labeler.camera import (  # noqa: E402
+from roadtrace.labeler.camera import (  # noqa: E402
     discriminant_label,
     fit_ridge,
     patch_label,
     ridge_score,
     training_patches,
 )
-from labeler.config import ConfigError, from_mapping  # noqa: E402
+from roadtrace.labeler.config import ConfigError, from_mapping  # noqa: E402
 
 
 def test_patch_label_is_the_mean_of_known_pixels():
@@ -610,7 +610,7 @@ def test_camera_config_fields_are_validated_by_name():
 
 
 def test_backbone_follows_the_camera_config():
-    from labeler.camera import backbone_options
+    from roadtrace.labeler.camera import backbone_options
 
     cfg = LabelerConfig(features_layers=("stage4", "stage6"), features_normalization="imagenet",
                         features_stride=16)

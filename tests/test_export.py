@@ -12,18 +12,18 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from labeler.config import ConfigError
+from roadtrace.labeler.config import ConfigError
 
 try:
     from tests.fixtures_predictor import trained_run
 except ImportError:  # tests/ on sys.path instead of the repo root
     from fixtures_predictor import trained_run
 
-from export.config import ExportConfig
-from export.onnx_export import export_checkpoint
-from export.verify import VerificationError, load_frames
-from predictor.checkpoint import load_checkpoint, model_from_checkpoint
-from predictor.models import ContractSegmenter, build_segmenter
+from roadtrace.export.config import ExportConfig
+from roadtrace.export.onnx_export import export_checkpoint
+from roadtrace.export.verify import VerificationError, load_frames
+from roadtrace.predictor.checkpoint import load_checkpoint, model_from_checkpoint
+from roadtrace.predictor.models import ContractSegmenter, build_segmenter
 
 torch.set_num_threads(2)
 CONTRACT_KEYS = ("roadtrace.input_height", "roadtrace.input_width", "roadtrace.color_order", "roadtrace.layout",
@@ -149,7 +149,7 @@ def test_failed_verification_leaves_nothing_behind(run, tmp_path):
 
 
 def test_bad_or_foreign_checkpoint_is_a_clear_cli_error(tmp_path, capsys):
-    from export.cli import main
+    from roadtrace.export.cli import main
 
     (tmp_path / "junk.pt").write_bytes(b"garbage")
     torch.save(build_segmenter("lraspp_mobilenet_v3_large").net.state_dict(), tmp_path / "foreign.pt")

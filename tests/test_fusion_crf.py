@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from labeler.config import LabelerConfig
-from labeler.crf import (
+from roadtrace.labeler.config import LabelerConfig
+from roadtrace.labeler.crf import (
     CRFError,
     CRFParams,
     binary_label,
@@ -15,14 +15,14 @@ from labeler.crf import (
     threshold_label,
     unary_from_label,
 )
-from labeler.fusion import (
+from roadtrace.labeler.fusion import (
     FusionError,
     confidence_fusion,
     fuse_labels,
     fuse_lidar_camera,
     parse_components,
 )
-from labeler.metrics import confusion
+from roadtrace.labeler.metrics import confusion
 
 NAN = np.nan
 

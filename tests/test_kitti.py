@@ -11,14 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from labeler.config import from_mapping
-from labeler.frame import FrameError
-from labeler.layouts import kitti
-from labeler.lidar import lidar_labels
-from labeler.trajectory import RingStatus, fit_trajectory
+from roadtrace.labeler.config import from_mapping
+from roadtrace.labeler.frame import FrameError
+from roadtrace.labeler.layouts import kitti
+from roadtrace.labeler.lidar import lidar_labels
+from roadtrace.labeler.trajectory import RingStatus, fit_trajectory
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti-object-000114"
-pytestmark = pytest.mark.skipif(not (DATA / "000114.bin").exists(), reason="KITTI sample not present")
+DATA = Path(__file__).resolve().parent / "data" / "kitti-object-000114"
 
 LANE = (560, 680, 265, 330)  # u0, u1, v0, v1
 ISLAND = (150, 400, 272, 290)

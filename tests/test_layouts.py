@@ -10,10 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
-from labeler.config import ConfigError, LabelerConfig, from_mapping, load_params, read_params
-from labeler.frame import Calibration, FrameError, PoseStream, Scan
-from labeler.layouts import LayoutError, open_sequence
-from labeler.layouts.native import SequenceWriter
+from roadtrace.labeler.config import ConfigError, LabelerConfig, from_mapping, load_params, read_params
+from roadtrace.labeler.frame import Calibration, FrameError, PoseStream, Scan
+from roadtrace.labeler.layouts import LayoutError, open_sequence
+from roadtrace.labeler.layouts.native import SequenceWriter
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -211,7 +211,7 @@ def test_winter_errors(tmp_path):
 
 
 def test_winter_to_native_and_back(tmp_path):
-    from labeler.layouts import winter
+    from roadtrace.labeler.layouts import winter
 
     _write_winter(tmp_path / "w", "s", 2)
     seq = open_sequence(tmp_path / "w", "s")

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from labeler.config import LabelerConfig
-from labeler.geometry import project_points
-from labeler.lidar import (
+from roadtrace.labeler.config import LabelerConfig
+from roadtrace.labeler.geometry import project_points
+from roadtrace.labeler.lidar import (
     beyond_range_cut,
     combine_labels,
     delaunay_triangles,
@@ -18,7 +18,7 @@ from labeler.lidar import (
     rasterize_triangles,
     ring_ladder_triangles,
 )
-from labeler.trajectory import fit_trajectory
+from roadtrace.labeler.trajectory import fit_trajectory
 
 try:
     from tests import scans

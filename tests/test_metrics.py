@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from labeler import metrics_cli
-from labeler.metrics import Confusion, MetricsError, confusion, scores, total_confusion
+from roadtrace.labeler import metrics_cli
+from roadtrace.labeler.metrics import Confusion, MetricsError, confusion, scores, total_confusion
 
 
 def test_confusion_and_scores_by_hand():

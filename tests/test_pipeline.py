@@ -6,10 +6,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from labeler.frame import PoseStream
-from labeler.layouts import open_sequence
-from labeler.metrics import confusion
-from labeler.pipeline import Autolabeler, PipelineError
+from roadtrace.labeler.frame import PoseStream
+from roadtrace.labeler.layouts import open_sequence
+from roadtrace.labeler.metrics import confusion
+from roadtrace.labeler.pipeline import Autolabeler, PipelineError
 
 
 @pytest.fixture(scope="module")

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from labeler.ablation import ROWS, run_ablation
-from labeler.camera import create_backbone
-from labeler.fusion import confidence_fusion
-from labeler.layouts import open_sequence
-from labeler.metrics import Confusion, confusion
-from labeler.pipeline import Autolabeler
+from roadtrace.labeler.ablation import ROWS, run_ablation
+from roadtrace.labeler.camera import create_backbone
+from roadtrace.labeler.fusion import confidence_fusion
+from roadtrace.labeler.layouts import open_sequence
+from roadtrace.labeler.metrics import Confusion, confusion
+from roadtrace.labeler.pipeline import Autolabeler
 
 MARGIN = {"small_suburb": 0.02, "full_countryside": 0.2}  # measured: +0.036, +0.36
 PAPER = {"camera_scoring": "prototype", "features_layers": ["stage4", "stage6"],
@@ -52,9 +52,9 @@ def test_ablation_camera_rows_are_the_autolabel_output(seq, backbone):
 
 
 def test_camera_learns_only_from_the_lidar_cues_it_is_fused_with(seq, backbone):
-    from labeler.camera.label import CameraLabeler
-    from labeler.lidar import lidar_labels
-    from labeler.trajectory import fit_trajectory
+    from roadtrace.labeler.camera.label import CameraLabeler
+    from roadtrace.labeler.lidar import lidar_labels
+    from roadtrace.labeler.trajectory import fit_trajectory
 
     f = seq[0]
     cfg = seq.config

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from labeler.config import ConfigError
+from roadtrace.labeler.config import ConfigError
 
 try:
     from tests.fixtures_predictor import (
@@ -21,12 +21,12 @@ except ImportError:  # tests/ on sys.path instead of the repo root
         TINY, make_autolabel_dir, make_dataset, make_native_sequence, road_scene, trained_run,
     )
 
-from predictor.augment import Augmenter
-from predictor.checkpoint import REQUIRED, CheckpointError, load_checkpoint, model_from_checkpoint
-from predictor.config import TrainConfig, from_mapping
-from predictor.data import DataError, RoadDataset, read_autolabel_dir, split_train_val
-from predictor.models import ARCHS, WeightsError, build_segmenter, load_weights_file
-from predictor.train import config_for_resume, train
+from roadtrace.predictor.augment import Augmenter
+from roadtrace.predictor.checkpoint import REQUIRED, CheckpointError, load_checkpoint, model_from_checkpoint
+from roadtrace.predictor.config import TrainConfig, from_mapping
+from roadtrace.predictor.data import DataError, RoadDataset, read_autolabel_dir, split_train_val
+from roadtrace.predictor.models import ARCHS, WeightsError, build_segmenter, load_weights_file
+from roadtrace.predictor.train import config_for_resume, train
 
 torch.set_num_threads(2)
 

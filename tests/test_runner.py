@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from labeler.layouts import atomic, open_sequence
-from labeler.runner import RunnerError, RunSpec, autolabel_sequence, parse_components
+from roadtrace.core import atomic
+from roadtrace.labeler.layouts import open_sequence
+from roadtrace.labeler.runner import RunnerError, RunSpec, autolabel_sequence, parse_components
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -43,7 +44,7 @@ def test_outputs_and_manifest(first_run, small_suburb):
     assert m["params"]["height_label_std"] == 0.1 and m["components"] == ["camera", "height", "gradient"]
     assert m["source"]["path"] == str(small_suburb) and "numpy" in m["versions"]
     # the labels are road labels: compare with ground truth
-    from labeler.metrics import total_confusion
+    from roadtrace.labeler.metrics import total_confusion
 
     c = total_confusion((_labels(out)[f.name] > 0, f.gt_mask) for f in seq)
     assert c.scores()["iou"] > 0.6
@@ -85,7 +86,7 @@ def test_other_settings_refuse_to_mix_into_a_run(first_run, tmp_path):
 
 
 def test_interrupted_run_leaves_no_partial_file(small_suburb, tmp_path, monkeypatch):
-    import labeler.overlays as overlays
+    import roadtrace.labeler.overlays as overlays
 
     calls = {"n": 0}
     real = overlays.render_overlay

@@ -9,12 +9,12 @@ import grpc
 import numpy as np
 import pytest
 
-from labeler.frame import Calibration, Frame, OriginPoints, PoseStream, Scan
-from labeler.config import LabelerConfig
-from service import codec
-from service.client import AutolabelClient, frame_message, params_of
-from service.config import ServiceConfig
-from service.server import serve_autolabel
+from roadtrace.labeler.frame import Calibration, Frame, OriginPoints, PoseStream, Scan
+from roadtrace.labeler.config import LabelerConfig
+from roadtrace.service import codec
+from roadtrace.service.client import AutolabelClient, frame_message, params_of
+from roadtrace.service.config import ServiceConfig
+from roadtrace.service.server import serve_autolabel
 
 IMG_H, IMG_W = 24, 32
 K = np.array([[30.0, 0, 16], [0, 30.0, 12], [0, 0, 1]])
@@ -200,7 +200,7 @@ def test_stream_deadline_and_cancel_stop_the_work(fake):
 
 
 def test_client_cli_streams_a_native_sequence(fake, tmp_path, capsys):
-    from labeler.layouts.native import SequenceWriter
+    from roadtrace.labeler.layouts.native import SequenceWriter
     from roadtrace.cli import main
 
     frames = make_frames(3, seed=4)
@@ -236,7 +236,7 @@ def test_serve_autolabel_rejects_bad_params_by_name(tmp_path, capsys):
 
 def test_real_pipeline_matches_a_direct_run():
     """The served pipeline is labeler.pipeline.Autolabeler: same labels as calling it directly."""
-    pipeline = pytest.importorskip("labeler.pipeline", reason="labeler.pipeline is not in the tree yet")
+    pipeline = pytest.importorskip("roadtrace.labeler.pipeline", reason="roadtrace.labeler.pipeline is not in the tree yet")
     import dataclasses
 
     from scans import road_frame

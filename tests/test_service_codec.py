@@ -8,9 +8,9 @@ from hypothesis import strategies as st
 
 from test_service_support import image, jpeg, png
 
-from service import codec
-from service.client import seg_pb
-from service.config import ConfigError, ServiceConfig, read_token
+from roadtrace.service import codec
+from roadtrace.service.client import seg_pb
+from roadtrace.service.config import ConfigError, ServiceConfig, read_token
 
 
 def _raw(h, w, fmt, data):

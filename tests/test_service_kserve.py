@@ -13,9 +13,9 @@ from tritonclient.utils import InferenceServerException
 
 from test_service_support import H, W, direct, image, model_path, seg_server, segmenter  # noqa: F401
 
-from service import codegen
-from service.config import ServiceConfig
-from service.server import serve_segment
+from roadtrace.service import protos
+from roadtrace.service.config import ServiceConfig
+from roadtrace.service.server import serve_segment
 
 MODEL = "road_segmentation"
 
@@ -45,7 +45,7 @@ def test_message_definitions_match_tritonclients():
     """Every message, field number, type and RPC of our proto is the one Triton's client uses.
 
     Both live in one process: ours in a private descriptor pool, Triton's in the default one."""
-    ours = codegen.kserve_pool()
+    ours = protos.kserve_pool()
     compared = 0
     for fname, theirs_fd in (("kserve/grpc_service.proto", triton_pb2.DESCRIPTOR),
                              ("kserve/model_config.proto", triton_config_pb2.DESCRIPTOR)):
@@ -61,7 +61,7 @@ def test_message_definitions_match_tritonclients():
             theirs = theirs_fd.pool.FindEnumTypeByName("inference." + e.name)
             assert {v.name: v.number for v in e.values} == {v.name: v.number for v in theirs.values}
     assert compared > 60
-    svc = codegen.kserve_service_descriptor()
+    svc = protos.kserve_service_descriptor()
     theirs = triton_pb2.DESCRIPTOR.services_by_name["GRPCInferenceService"]
     for m in svc.methods:
         t = theirs.methods_by_name[m.name]

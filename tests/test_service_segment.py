@@ -11,10 +11,10 @@ import pytest
 
 from test_service_support import H, W, direct, image, jpeg, png, seg_server, segmenter, model_path  # noqa: F401
 
-from service import codec
-from service.client import SegmentClient, seg_grpc, seg_pb, segment_request
-from service.config import ServiceConfig
-from service.server import serve_segment
+from roadtrace.service import codec
+from roadtrace.service.client import SegmentClient, seg_grpc, seg_pb, segment_request
+from roadtrace.service.config import ServiceConfig
+from roadtrace.service.server import serve_segment
 
 
 @pytest.fixture

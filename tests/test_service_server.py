@@ -16,9 +16,9 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from test_service_support import H, REPO, env, image, model_path, python, seg_server, segmenter  # noqa: F401
 
-from service.client import SegmentClient, segment_request, seg_grpc
-from service.config import ServiceConfig
-from service.server import serve_segment
+from roadtrace.service.client import SegmentClient, segment_request, seg_grpc
+from roadtrace.service.config import ServiceConfig
+from roadtrace.service.server import serve_segment
 
 SEG = "roadtrace.v1.RoadSegmentation"
 KSERVE = "inference.GRPCInferenceService"
@@ -202,7 +202,7 @@ import json, sys
 import numpy as np
 from roadtrace.cli import build_parser
 args = build_parser(only="serve").parse_args(["serve", "segment", "--model", {str(model_path)!r}, "--port", "0"])
-from service import cli, server, client, codec, kserve, segment
+from roadtrace.service import cli, server, client, codec, kserve, segment
 running = server.serve_segment(cli.config_from_args(args))
 with client.SegmentClient(running.target) as c:
     assert c.segment(np.zeros((8, 8, 3), "uint8")).mask.shape == (8, 8)
@@ -228,7 +228,7 @@ def test_cli_rejects_bad_settings_by_name(tmp_path, model_path, capsys):
 
 
 def test_port_in_use_is_an_error(seg_server, segmenter):
-    from service.config import ConfigError
+    from roadtrace.service.config import ConfigError
 
     with pytest.raises(ConfigError, match="port"):
         serve_segment(ServiceConfig(port=seg_server.port), model=segmenter)

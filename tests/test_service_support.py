@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from export.contract import reference_model
+from roadtrace.export.contract import reference_model
 
 REPO = Path(__file__).resolve().parent.parent
 H, W = 64, 96
@@ -82,7 +82,7 @@ def model_path(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def segmenter(model_path):
-    from service.model import Segmenter
+    from roadtrace.service.model import Segmenter
 
     return Segmenter(model_path, threads=1)
 
@@ -90,8 +90,8 @@ def segmenter(model_path):
 @pytest.fixture(scope="module")
 def seg_server(segmenter):
     """An in-process segment server (roadtrace.v1 + KServe) on an ephemeral localhost port."""
-    from service.config import ServiceConfig
-    from service.server import serve_segment
+    from roadtrace.service.config import ServiceConfig
+    from roadtrace.service.server import serve_segment
 
     running = serve_segment(ServiceConfig(port=0, workers=8, max_message_bytes=4 * 2**20,
                                           max_image_pixels=1_000_000), model=segmenter)

@@ -1,14 +1,14 @@
-"""The synthetic winter world (labeler.sim): determinism, geometry, ground truth, poses, I/O."""
+"""The synthetic winter world (roadtrace.datasets.synthetic): determinism, geometry, ground truth, poses, I/O."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from labeler.geometry import (apply_planar, enu_to_gnss_vehicle, latlon_to_utm, project_points,
+from roadtrace.labeler.geometry import (apply_planar, enu_to_gnss_vehicle, latlon_to_utm, project_points,
                               transform_points)
-from labeler.sim import GNSS_RATE, LidarModel, SceneConfig, Synthesizer
-from labeler.sim import objects as ob
-from labeler.sim.world import BANK, DRIVEWAY, HOUSE, ROAD, SIDEWALK, SKY, VEHICLE, SDGrid, World
+from roadtrace.datasets.synthetic import GNSS_RATE, LidarModel, SceneConfig, Synthesizer
+from roadtrace.datasets.synthetic import objects as ob
+from roadtrace.datasets.synthetic.world import BANK, DRIVEWAY, HOUSE, ROAD, SIDEWALK, SKY, VEHICLE, SDGrid, World
 
 W, H = 612, 200  # half the paper's 1224 x 400: same field of view, a quarter of the rays
 FAST_LIDAR = LidarModel(azimuth_step=1.0)
@@ -278,7 +278,7 @@ def test_lidar_is_a_vlp32c_on_a_2_1_m_roof(country):
 
 
 def test_returns_fade_with_range_darkness_and_grazing_and_vibration_ripples_rings():
-    from labeler.sim.lidar import return_probability
+    from roadtrace.datasets.synthetic.lidar import return_probability
 
     t = np.array([10.0, 60.0, 150.0, np.inf])
     p = return_probability(t, np.full(4, 0.8), np.full(4, 0.5), 160.0, 0.02)
@@ -401,7 +401,7 @@ def test_analytic_primitives():
 
 # --------------------------------------------------------------------------- writing
 def test_written_sequence_loads_back_with_the_same_arrays(tmp_path):
-    from labeler.layouts import open_sequence
+    from roadtrace.labeler.layouts import open_sequence
 
     syn = Synthesizer("countryside", frames=2, seed=21, width=160, height=52, lidar=FAST_LIDAR)
     out = syn.write(tmp_path / "seq")
@@ -420,7 +420,7 @@ def test_written_sequence_loads_back_with_the_same_arrays(tmp_path):
 
 
 def test_cli_writes_a_sequence(tmp_path, capsys):
-    from labeler.layouts import open_sequence
+    from roadtrace.labeler.layouts import open_sequence
     from roadtrace.cli import main
 
     out = tmp_path / "synth"

@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from labeler.config import LabelerConfig
-from labeler.frame import FrameError, PoseStream, Scan
-from labeler.geometry import project_points
-from labeler.trajectory import (
+from roadtrace.labeler.config import LabelerConfig
+from roadtrace.labeler.frame import FrameError, PoseStream, Scan
+from roadtrace.labeler.geometry import project_points
+from roadtrace.labeler.trajectory import (
     RingStatus,
     apply_occlusion_policy,
     fit_trajectory,

@@ -158,7 +158,7 @@ class CameraLabeler:
                  min_patch_fraction: float = 0.5, min_feats_rule: str = "fraction",
                  kmeans_k: int = 4, knn_k: int = 10, max_reference: int = 1024):
         if config is None:
-            from labeler.config import LabelerConfig
+            from roadtrace.labeler.config import LabelerConfig
 
             config = LabelerConfig()
         scoring = config.camera_scoring if scoring is None else scoring

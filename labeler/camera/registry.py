@@ -32,7 +32,7 @@ class BackboneError(ValueError):
 
 
 _REGISTRY: dict[str, Callable[..., "Backbone"]] = {}
-_BUILTIN_MODULES = ("labeler.camera.efficientnet", "labeler.camera.dinov2")
+_BUILTIN_MODULES = ("roadtrace.labeler.camera.efficientnet", "roadtrace.labeler.camera.dinov2")
 
 
 def register_backbone(name: str):

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..config import LabelerConfig, from_mapping
 from ..frame import Calibration, Frame, FrameError, OriginPoints, PoseStream, Scan, Sequence
-from . import atomic
+from roadtrace.core import atomic
 
 FORMAT = "roadtrace-native"
 VERSION = 1

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..config import LabelerConfig, from_mapping
 from ..frame import Calibration, Frame, FrameError, OriginPoints, PoseStream, Scan, Sequence
-from . import atomic
+from roadtrace.core import atomic
 from .native import LayoutError, read_poses_csv
 
 _MATRICES = {"camera_matrix": (3, 3), "dist_coeffs": None, "extrinsics": (4, 4), "gnss2lidar": (4, 4)}

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..frame import Scan
+from roadtrace.labeler.frame import Scan
 from .raycast import cast, terrain_normals, wrap_angle
 from .world import BANK, DITCH, DRIVEWAY, FIELD, FOREST, ROAD, SIDEWALK, SKY, YARD, SDGrid, World
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..frame import Calibration, Frame, OriginPoints, PoseStream, Scan
+from roadtrace.labeler.frame import Calibration, Frame, OriginPoints, PoseStream, Scan
 from . import props
 from .camera import CameraModel, CameraView, Look, render
 from .lidar import LidarModel, LidarReturns, simulate_scan
@@ -153,7 +153,7 @@ class Synthesizer:
 
     def frame(self, i: int, sim: SimFrame | None = None, config=None) -> Frame:
         """Frame i as the labeler sees it (poses from the frame's pose on)."""
-        from ..config import LabelerConfig
+        from roadtrace.labeler.config import LabelerConfig
 
         sim = sim or self.render(i)
         origin = OriginPoints.from_config(config or LabelerConfig())
@@ -161,7 +161,7 @@ class Synthesizer:
 
     def write(self, out_dir: str | Path, name: str | None = None, progress=None) -> Path:
         """Render every frame into a native sequence directory ``out_dir``."""
-        from ..layouts.native import SequenceWriter
+        from roadtrace.labeler.layouts.native import SequenceWriter
 
         out_dir = Path(out_dir)
         name = name or f"{self.config.scene}-{self.seed}"

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..frame import PoseStream
-from ..geometry import latlon_to_utm, utm_to_latlon
+from roadtrace.labeler.frame import PoseStream
+from roadtrace.labeler.geometry import latlon_to_utm, utm_to_latlon
 from .noise import Smooth1D, Streams
 from .world import MI, World
 

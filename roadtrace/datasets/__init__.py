@@ -1,0 +1,1 @@
+"""Data sources that are not a recording: the synthetic winter world (``synthetic``)."""
