@@ -1,15 +1,17 @@
 """roadtrace.v1.Autolabel: the labeler pipeline behind gRPC.
 
-One pipeline (``labeler.pipeline.Autolabeler``) per call, so the camera prototype memory is
+One pipeline (``roadtrace.labeler.pipeline.Autolabeler``) per call, so the camera prototype memory is
 carried across the frames of a call and never leaks between calls.  The request is turned
-into ``labeler.frame`` objects (Calibration, PoseStream, Scan, OriginPoints.from_config);
-params go through ``labeler.config.from_mapping`` over the server's config.  A malformed frame
+into ``roadtrace.labeler.frame`` objects (Calibration, PoseStream, Scan, OriginPoints.from_config);
+params go through ``roadtrace.labeler.config.from_mapping`` over the server's config.  A malformed frame
 fails that frame (its FrameResult.status and message); a malformed call-level part
 (calibration, poses, params, header) fails the call with INVALID_ARGUMENT.
-The pipeline (and with it torch) is imported only when the first call builds one.
+The pipeline module is imported at start-up (``check_pipeline``: a missing dependency refuses
+to start); torch, for the camera features, only when the first call builds a pipeline.
 """
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import logging
 import re
@@ -62,8 +64,14 @@ def check_pipeline(cfg: LabelerConfig, components: tuple[str, ...]) -> None:
             raise ServiceConfigError(f"features: the camera backbones cannot be imported ({e})") from None
         if cfg.features not in known:
             raise ServiceConfigError(f"features: unknown backbone {cfg.features!r} (known: {', '.join(known)})")
-    if importlib.util.find_spec("roadtrace.labeler.pipeline") is None:
-        raise ServiceConfigError("components: the labeler pipeline (labeler.pipeline) is not installed")
+    try:  # its own dependencies (scipy, ...) too: a [serve]-only install must refuse to start
+        importlib.import_module("roadtrace.labeler.pipeline")
+    except ModuleNotFoundError as e:
+        raise ServiceConfigError(f"components: the labeler pipeline cannot be imported ({e}); "
+                                 "it needs the 'label' extra: pip install 'roadtrace[label]'") from None
+    if "camera" in components and importlib.util.find_spec("torch") is None:
+        raise ServiceConfigError("components: the camera component needs torch (the 'label' extra): "
+                                 "pip install 'roadtrace[label]'")
 
 
 def _retag(err: ValueError, prefix: str = "") -> InputError:

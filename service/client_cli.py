@@ -3,7 +3,7 @@
 * ``segment IMAGE ... --target HOST:PORT --out DIR`` streams the images (as their file bytes)
   and writes ``DIR/<stem>.png`` masks (0 / 255).
 * ``autolabel SRC [--seq NAME] --target HOST:PORT --out DIR`` reads the sequence with
-  ``labeler.layouts.open_sequence``, streams its frames and writes ``DIR/labels/<frame>.png``
+  ``roadtrace.labeler.layouts.open_sequence``, streams its frames and writes ``DIR/labels/<frame>.png``
   (0 / 255) and ``DIR/soft/<frame>.png`` (0..255).
 Exit status: 0 all done, 1 some item or the call failed, 2 bad arguments.
 """
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -40,6 +41,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _common(al, 50052, None)
 
 
+def _check_out(out: Path) -> str | None:
+    """Why ``--out`` cannot take the results (one line), or None; made before anything is sent."""
+    if out.exists() and not out.is_dir():
+        return f"--out {out}: exists and is not a directory"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        return f"--out {out}: cannot create the directory ({e.strerror})"
+    if not os.access(out, os.W_OK | os.X_OK):
+        return f"--out {out}: directory is not writable"
+    return None
+
+
 def _write(path: Path, data: bytes) -> None:
     from roadtrace.core.atomic import write_bytes
 
@@ -65,6 +79,9 @@ def _segment(args) -> int:
             print(f"error: {p} and {stems[p.stem]} would both write {p.stem}.png", file=sys.stderr)
             return 2
         stems[p.stem] = p
+    if (why := _check_out(args.out)) is not None:
+        print(f"error: {why}", file=sys.stderr)
+        return 2
     failed = 0
     try:
         with SegmentClient(args.target, **_client_kw(args)) as c:
@@ -76,6 +93,9 @@ def _segment(args) -> int:
                 _write(args.out / f"{path.stem}.png", res.response.mask.data)
     except grpc.RpcError as e:
         print(f"error: {e.code().name}: {e.details()}", file=sys.stderr)
+        return 1
+    except OSError as e:  # --out became unwritable while masks arrived
+        print(f"error: --out {args.out}: cannot write {e.filename or ''} ({e.strerror})", file=sys.stderr)
         return 1
     print(f"{len(args.images) - failed} masks written to {args.out}" + (f", {failed} failed" if failed else ""))
     return 1 if failed else 0
@@ -114,6 +134,9 @@ def _autolabel(args) -> int:
         return 2
     if seq.config is None:
         print(f"error: {args.src}: the sequence carries no labeler config", file=sys.stderr)
+        return 2
+    if (why := _check_out(args.out)) is not None:
+        print(f"error: {why}", file=sys.stderr)
         return 2
     ok = failed = 0
     sent: list[str] = []
