@@ -11,7 +11,11 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip setuptools wheel
 
-$(STAMP): pyproject.toml | $(BIN)/python
+# Reinstall (and so regenerate roadtrace/v1 and roadtrace/kserve, see setup.py) whenever the
+# build inputs change: the project, its build hook, the proto generator or any .proto.
+PROTOS  := $(wildcard proto/*/*.proto proto/*/*/*.proto)
+
+$(STAMP): pyproject.toml setup.py proto/build.py $(PROTOS) | $(BIN)/python
 	$(BIN)/pip install -q -e '.[all]'
 	touch $(STAMP)
 
