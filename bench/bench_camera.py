@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti-object-000114" / "000114_image.png"
+KITTI = Path(__file__).resolve().parents[1] / "tests" / "data" / "kitti-object-000114" / "000114_image.png"
 SIZE = (1224, 400)  # (W, H), the paper's input
 # Polygons in the original 1242x375 frame.
 ROAD = np.array([(0, 375), (1242, 375), (1242, 282), (980, 262), (760, 242), (690, 228),

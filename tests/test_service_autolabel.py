@@ -22,7 +22,7 @@ EXT = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]], float
 
 
 class FakePipeline:
-    """Stands in for labeler.pipeline.Autolabeler: mask from the image, soft from its memory."""
+    """Stands in for roadtrace.labeler.pipeline.Autolabeler: mask from the image, soft from its memory."""
 
     def __init__(self, cfg, log, delay=0.0):
         self.cfg, self.seen, self.delay = cfg, [], delay
@@ -235,7 +235,7 @@ def test_serve_autolabel_rejects_bad_params_by_name(tmp_path, capsys):
 
 
 def test_real_pipeline_matches_a_direct_run():
-    """The served pipeline is labeler.pipeline.Autolabeler: same labels as calling it directly."""
+    """The served pipeline is roadtrace.labeler.pipeline.Autolabeler: same labels as calling it directly."""
     pipeline = pytest.importorskip("roadtrace.labeler.pipeline", reason="roadtrace.labeler.pipeline is not in the tree yet")
     import dataclasses
 

@@ -207,7 +207,7 @@ running = server.serve_segment(cli.config_from_args(args))
 with client.SegmentClient(running.target) as c:
     assert c.segment(np.zeros((8, 8, 3), "uint8")).mask.shape == (8, 8)
 running.stop(0)
-print(json.dumps(sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "torchvision") or m.startswith("labeler"))))
+print(json.dumps(sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "torchvision") or m.startswith("roadtrace.labeler"))))
 """
     proc = python(code)
     assert proc.returncode == 0, proc.stderr

@@ -23,7 +23,7 @@ WEIGHTS = (0.6, 0.3, 0.1)  # R, G, B: a colour-order mistake changes the masks
 
 def make_contract_model(path: Path, h: int = H, w: int = W, threshold: float = 0.5,
                         batch: str | int = "N", props: dict | None = None) -> Path:
-    """The reference contract model (export.contract) with the tests' metadata."""
+    """The reference contract model (roadtrace.export.contract) with the tests' metadata."""
     meta = {"roadtrace.trained_on": json.dumps(["synthetic/a", "synthetic/b"]),
             "roadtrace.version": "test-1"}
     meta.update(props or {})
