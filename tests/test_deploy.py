@@ -42,7 +42,8 @@ VERSION = roadtrace.__version__
 AS_ROOT = hasattr(os, "geteuid") and os.geteuid() == 0
 # A root run drops these from the child's capability bounding set before exec, so file modes
 # bind it: CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH, CAP_FOWNER (linux/capability.h); PR_CAPBSET_DROP.
-DAC_CAPS, PR_CAPBSET_DROP = (1, 2, 3), 24
+DAC_CAPS, PR_CAPBSET_READ, PR_CAPBSET_DROP = (1, 2, 3), 23, 24
+CAPS_NOT_DROPPED = 121  # the child's exit status when it could not drop them (no CAP_SETPCAP)
 SEG, KSERVE = "roadtrace.v1.RoadSegmentation", "inference.GRPCInferenceService"
 #: checkout folder -> where its modules land in the wheel (pyproject.toml's package-dir)
 PACKAGE_DIRS = {"roadtrace": "roadtrace", "labeler": "roadtrace/labeler", "predictor": "roadtrace/predictor",
@@ -114,11 +115,13 @@ def deployed():
 
         venv = base / "venv"
         t0 = time.perf_counter()
-        _run([sys.executable, "-m", "venv", str(venv)], 120, "python -m venv", env=clean, cwd=base)
+        # without pip (ensurepip is the slow part): this pip installs into it with --python,
+        # and the venv holds roadtrace and its [serve] dependencies only
+        _run([sys.executable, "-m", "venv", "--without-pip", str(venv)], 120, "python -m venv", env=clean, cwd=base)
         times["venv_s"] = time.perf_counter() - t0
         py = venv / "bin" / "python"
         t0 = time.perf_counter()
-        _run([str(py), "-m", "pip", "install", "--no-cache-dir", "-q", f"{wheels[0]}[serve]"], 300,
+        _run([*_pip(py), "install", "--no-cache-dir", "-q", f"{wheels[0]}[serve]"], 300,
              "installing the wheel with [serve] into a fresh venv (it needs the package registry, or "
              "the wheels in pip's find-links)", env=clean, cwd=base)
         times["install_s"] = time.perf_counter() - t0
@@ -138,10 +141,15 @@ def deployed():
         shutil.rmtree(base, ignore_errors=True)
 
 
+def _pip(py: Path) -> list[str]:
+    """This environment's pip, acting on the venv of ``py``."""
+    return [sys.executable, "-m", "pip", "--python", str(py)]
+
+
 def _drop_dac_caps() -> None:  # runs in the child, before exec
     for cap in DAC_CAPS:
-        if _prctl(PR_CAPBSET_DROP, cap, 0, 0, 0) != 0:
-            os._exit(121)
+        if _prctl(PR_CAPBSET_READ, cap, 0, 0, 0) == 1 and _prctl(PR_CAPBSET_DROP, cap, 0, 0, 0) != 0:
+            os._exit(CAPS_NOT_DROPPED)
 
 
 _prctl = ctypes.CDLL(None, use_errno=True).prctl if AS_ROOT else None
@@ -189,7 +197,7 @@ def test_serve_install_has_no_torch_onnx_or_grpc_tools(deployed):
 
 @pytest.mark.slow
 def test_pip_show_lists_only_roadtrace_files(deployed):
-    proc = _venv_run(deployed, deployed.py, "-m", "pip", "show", "-f", "roadtrace")
+    proc = _venv_run(deployed, *_pip(deployed.py), "show", "-f", "roadtrace")
     assert proc.returncode == 0, proc.stderr
     files = proc.stdout.split("Files:", 1)[1].split()
     assert f"roadtrace-{VERSION}.dist-info/RECORD" in files and "roadtrace/v1/segmentation_pb2.py" in files
@@ -202,6 +210,7 @@ def test_install_is_read_only_for_the_server(deployed):
     """The read-only case is real: the user the server runs as cannot write into the package."""
     code = f"open({str(deployed.site / 'roadtrace' / 'probe.txt')!r}, 'w')"
     proc = _venv_run(deployed, deployed.py, "-c", code, **_unprivileged())
+    assert proc.returncode != CAPS_NOT_DROPPED, "root without CAP_SETPCAP: run the tests as a normal user"
     assert proc.returncode != 0 and "PermissionError" in proc.stderr, proc.stderr
     assert not (deployed.site / "roadtrace" / "probe.txt").exists()
 
@@ -335,7 +344,7 @@ def _one_line_needs(proc: subprocess.CompletedProcess, name: str, extras_: list[
 
 @pytest.mark.slow
 @pytest.mark.parametrize("argv,needs", NEEDS, ids=[a[0] for a, _ in NEEDS])
-def test_commands_name_their_extra_in_one_line(deployed, tmp_path, argv, needs):
+def test_commands_name_their_extra_in_one_line(deployed, argv, needs):
     cwd = deployed.work / f"cli-{argv[0]}"
     cwd.mkdir()
     for tail in (argv[1:], ["--help"]):
