@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Mapping
@@ -25,6 +26,10 @@ def _vec3(x, y, z):
 class LabelerConfig:
     # --- 1. trajectory -------------------------------------------------------------------
     trajectory_length: float = 100.0  # m of driven path kept from the frame's pose on
+    # Near the end of a recording less than trajectory_length remains: a frame is labelled
+    # with the future path there is (never extrapolated) down to this length, and skipped,
+    # with the reason in the manifest, below it.  0: label whatever remains.
+    min_trajectory_length: float = 0.0
     # --- 2. field of view ------------------------------------------------------------------
     lidar_fov: float = 90.0  # degrees, |atan2(y, x)| < lidar_fov / 2 kept
     # --- 3. centre point per ring ----------------------------------------------------------
@@ -87,6 +92,10 @@ class LabelerConfig:
     r_wheel_scan_loc: tuple[float, float, float] = _vec3(2.0, -1.0, -2.1)
     crop_start: int = 0  # first image row kept at load
     crop_end: int | None = None  # one past the last row kept (None: to the bottom)
+    # --- raw sensor recordings (applied at load by the KITTI raw / KITTI-360 readers) --------
+    image_stream: str | None = None  # camera folder, e.g. image_02 | image_03 (None: the layout's default)
+    scan_min_z: float | None = None  # m: drop points farther than this below the lidar (multipath ghosts)
+    scan_max_range: float | None = None  # m: drop returns beyond the sensor's range
 
     def __post_init__(self):
         _validate(self)
@@ -118,7 +127,7 @@ _UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold"}
 _NON_NEGATIVE = {
     "height_filter_threshold", "distance_filter_threshold", "occlusion_filter_pixel_threshold",
     "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",
-    "crop_start", "camera_ridge",
+    "crop_start", "camera_ridge", "min_trajectory_length",
 }
 _CHOICES = {
     "occlusion_policy": ("stop", "discard"),
@@ -147,6 +156,15 @@ def _validate(cfg: LabelerConfig) -> None:
     _validate_camera(cfg)
     if cfg.occlusion_range_margin is not None and cfg.occlusion_range_margin < 0:
         raise ConfigError(f"occlusion_range_margin: must be >= 0 or null, got {cfg.occlusion_range_margin}")
+    if cfg.min_trajectory_length > cfg.trajectory_length:
+        raise ConfigError(
+            f"min_trajectory_length: must not exceed trajectory_length ({cfg.trajectory_length}), "
+            f"got {cfg.min_trajectory_length}"
+        )
+    if cfg.scan_max_range is not None and not cfg.scan_max_range > 0:
+        raise ConfigError(f"scan_max_range: must be > 0 or null, got {cfg.scan_max_range}")
+    if cfg.image_stream is not None and not re.fullmatch(r"image_\d\d", cfg.image_stream):
+        raise ConfigError(f"image_stream: expected a camera folder like image_02, got {cfg.image_stream!r}")
     if not 0 < cfg.crf_scale <= 1:
         raise ConfigError(f"crf_scale: must be in (0, 1], got {cfg.crf_scale}")
     if cfg.lidar_fov > 360:

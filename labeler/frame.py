@@ -256,6 +256,9 @@ class Sequence:
     # Optional fast path: (image, gt_mask | None) of frame i without reading its scan.
     image_loader: "Callable[[int], tuple[np.ndarray, np.ndarray | None]] | None" = field(
         default=None, repr=False)
+    # What the reader found worth reporting about the recording (e.g. frames whose sensor
+    # timestamps disagree); `roadtrace info` prints it and the manifest keeps it.
+    checks: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.frame_names)

@@ -35,6 +35,7 @@ import numpy as np
 from .config import LabelerConfig
 from roadtrace.core import atomic
 from .layouts import open_sequence
+from .trajectory import future_path_length
 
 ALL_COMPONENTS = ("camera", "height", "gradient")
 SUBDIRS = ("labels", "soft", "overlays")
@@ -161,11 +162,18 @@ def _label_indices(labeler, seq, out: Path, indices: list[int], bar=None) -> lis
             labeler.warm_up(seq, i)
         t0 = time.perf_counter()
         frame = seq[i]
-        labels = labeler.label(frame)
-        write_frame(out, frame, labels)
-        stats.append({"frame": frame.name, "seconds": time.perf_counter() - t0,
-                      "trajectory_rings": labels.n_trajectory_rings,
-                      "camera_prototype": labels.prototype_source})
+        cfg = labeler.config
+        length = future_path_length(frame.poses.lat, frame.poses.lon, cfg.trajectory_length)
+        if length < cfg.min_trajectory_length:  # a real drive ends: say so, never extrapolate
+            stats.append({"frame": frame.name, "trajectory_m": round(length, 2), "skipped": (
+                f"future path {length:.1f} m < min_trajectory_length {cfg.min_trajectory_length:g} m")})
+        else:
+            labels = labeler.label(frame)
+            write_frame(out, frame, labels)
+            stats.append({"frame": frame.name, "seconds": time.perf_counter() - t0,
+                          "trajectory_m": round(length, 2),
+                          "trajectory_rings": labels.n_trajectory_rings,
+                          "camera_prototype": labels.prototype_source})
         if bar is not None:
             bar.update(1)
         prev = i
@@ -207,7 +215,8 @@ def autolabel_sequence(
                 f.unlink()
     manifest = dict(key, features=config.features, versions=versions(), status="running",
                     frames=[n for n in seq.frame_names if frame_complete(out, n)],
-                    started=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+                    started=time.strftime("%Y-%m-%dT%H:%M:%S%z"), source_checks=seq.checks,
+                    frame_info=_old_frame_info(out, overwrite), skipped={})
     atomic.write_json(out / "manifest.json", manifest)
     todo = [i for i, n in enumerate(seq.frame_names) if not frame_complete(out, n)]
     skipped = len(seq) - len(todo)
@@ -231,13 +240,32 @@ def autolabel_sequence(
     finally:
         bar.close()
         manifest["frames"] = [n for n in seq.frame_names if frame_complete(out, n)]
-        manifest["status"] = "complete" if len(manifest["frames"]) == len(seq) else "partial"
+        for st in stats:  # per frame: the future path it was labelled with, or why not
+            manifest["frame_info"][st["frame"]] = {
+                k: st[k] for k in ("trajectory_m", "trajectory_rings") if k in st}
+            if "skipped" in st:
+                manifest["skipped"][st["frame"]] = st["skipped"]
+        done = len(manifest["frames"]) + len(manifest["skipped"])
+        manifest["status"] = "complete" if done == len(seq) else "partial"
         manifest["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         atomic.write_json(out / "manifest.json", manifest)
-    secs = [s["seconds"] for s in stats]
-    return {"frames": len(seq), "labelled": len(stats), "skipped": skipped,
+    secs = [s["seconds"] for s in stats if "seconds" in s]
+    return {"frames": len(seq), "labelled": len(secs), "skipped": skipped,
+            "too_short": sum(1 for s in stats if "skipped" in s),
             "seconds_per_frame": float(np.mean(secs)) if secs else 0.0,
-            "no_trajectory": sum(1 for s in stats if s["trajectory_rings"] == 0)}
+            "no_trajectory": sum(1 for s in stats if s.get("trajectory_rings") == 0)}
+
+
+def _old_frame_info(out: Path, overwrite: bool) -> dict:
+    """A resumed run keeps what the manifest says about frames labelled before."""
+    p = out / "manifest.json"
+    if overwrite or not p.is_file():
+        return {}
+    try:
+        info = json.loads(p.read_text()).get("frame_info", {})
+    except json.JSONDecodeError:  # pragma: no cover - _check_manifest refused it already
+        return {}
+    return info if isinstance(info, dict) else {}
 
 
 def _sequential(spec: RunSpec, out: Path, todo: list[int], bar) -> list[dict]:

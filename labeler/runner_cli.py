@@ -8,9 +8,13 @@ from pathlib import Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("src", help="native sequence directory, or winter-layout ROOT with --seq")
+    p.add_argument("src", help="native sequence directory; winter-layout ROOT, KITTI raw date "
+                   "folder or KITTI-360 ROOT with --seq/--drive")
     p.add_argument("--out", required=True, help="output directory (labels/, soft/, overlays/)")
-    p.add_argument("--seq", help="sequence name under a winter ROOT")
+    p.add_argument("--seq", "--drive", dest="seq",
+                   help="sequence under a winter ROOT, drive of a KITTI raw date folder or KITTI-360 ROOT")
+    p.add_argument("--camera", help="camera folder of a KITTI raw / KITTI-360 drive "
+                   "(image_02 | image_03; image_00 | image_01); sets image_stream")
     p.add_argument("--params", help="params file (YAML/JSON, the authors' parameter names)")
     p.add_argument("--features", help="camera backbone (efficientnet-lite0 | dinov2)")
     p.add_argument("--features-checkpoint", help="local weights file for the backbone (dinov2)")
@@ -33,6 +37,8 @@ def run(args) -> int:
         overrides = read_params(args.params) if args.params else {}
         if args.features:
             overrides["features"] = args.features
+        if args.camera:
+            overrides["image_stream"] = args.camera
         if args.features_checkpoint:
             overrides["features_checkpoint"] = str(Path(args.features_checkpoint).resolve())
         from_mapping(overrides)

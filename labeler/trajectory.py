@@ -31,6 +31,7 @@ __all__ = [
     "Trajectory",
     "finite_mask",
     "future_poses_lidar",
+    "future_path_length",
     "fov_mask",
     "project",
     "ring_bounds",
@@ -114,6 +115,19 @@ def future_poses_lidar(
     heading = np.deg2rad(az[0] - az)
     heading = (heading + np.pi) % _TWO_PI - np.pi
     return np.stack([xl, yl], axis=1), heading
+
+
+def future_path_length(lat: np.ndarray, lon: np.ndarray, trajectory_length: float) -> float:
+    """Driven path length (m) of the future poses step 1 keeps: s_k of the last pose with
+    s_k <= trajectory_length (less than trajectory_length near the end of a recording; 0 for
+    fewer than two poses)."""
+    lat = np.asarray(lat, dtype=np.float64).reshape(-1)
+    lon = np.asarray(lon, dtype=np.float64).reshape(-1)
+    if lat.size < 2:
+        return 0.0
+    e, n = latlon_to_utm(lat, lon)
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(e), np.diff(n)))])
+    return float(s[s <= trajectory_length][-1])
 
 
 # --------------------------------------------------------------------------------------

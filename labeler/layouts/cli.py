@@ -9,15 +9,18 @@ import numpy as np
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("src", help="native sequence directory or winter-layout ROOT")
-    p.add_argument("--seq", help="sequence name under a winter ROOT's processed/")
+    p.add_argument("src", help="native sequence directory; winter-layout ROOT, KITTI raw date "
+                   "folder or KITTI-360 ROOT with --seq/--drive")
+    p.add_argument("--seq", "--drive", dest="seq",
+                   help="sequence under a winter ROOT's processed/, drive of a KITTI raw date folder or KITTI-360 ROOT")
+    p.add_argument("--camera", help="camera folder of a KITTI raw / KITTI-360 drive (sets image_stream)")
     p.add_argument("--params", help="params file (YAML/JSON, authors' parameter names)")
     p.add_argument("--frames", type=int, default=3, help="frames to load and check (default 3)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
 
 
 def report(seq, n_check: int) -> dict:
-    out = {"name": seq.name, "frames": len(seq), "checked": []}
+    out = {"name": seq.name, "frames": len(seq), "checks": dict(seq.checks), "checked": []}
     for i in range(min(n_check, len(seq))):
         f = seq[i]
         pts = f.scan.points
@@ -41,7 +44,9 @@ def run(args) -> int:
     from . import LayoutError, open_sequence
 
     try:
-        overrides = read_params(args.params) if args.params else None
+        overrides = read_params(args.params) if args.params else {}
+        if args.camera:
+            overrides["image_stream"] = args.camera
         seq = open_sequence(args.src, args.seq, overrides)
         rep = report(seq, args.frames)
     except (LayoutError, ConfigError, FileNotFoundError, ValueError) as e:
@@ -51,6 +56,8 @@ def run(args) -> int:
         print(json.dumps(rep, indent=2))
     else:
         print(f"sequence {rep['name']}: {rep['frames']} frames")
+        if rep["checks"]:
+            print("  checks: " + ", ".join(f"{k}={v}" for k, v in rep["checks"].items()))
         for c in rep["checked"]:
             print("  " + ", ".join(f"{k}={v}" for k, v in c.items()))
     return 0

@@ -1,0 +1,28 @@
+# Labeler parameters of the KITTI raw recordings (and KITTI-360's, the same car and lidar),
+# applied automatically by the kitti-raw and kitti-360 readers; a user's --params file
+# overrides any key.  Names are LabelerConfig's (the authors' names where they exist).
+#
+# Vehicle: VW Passat B6 Variant (wheelbase 2.71 m, track 1.55 m).  Velodyne HDL-64E on the
+# roof, 1.73 m above the ground (KITTI's setup figure).  Wheel-contact points in the lidar
+# frame (x forward, y left, z up): the front wheels, the seed paper's authors' values for
+# KITTI-360's car.
+center_scan_loc: [1.9, 0.0, -1.73]
+l_wheel_scan_loc: [1.9, 0.8, -1.73]
+r_wheel_scan_loc: [1.9, -0.8, -1.73]
+track_width: 1.6                 # m: wheel targets at +/-0.8 m, the origin wheels' spacing
+# Twice the half track (the ratio of the authors' 2 m to their 1 m); the default 2 m lets the
+# lowest beams' hood returns pass as wheel points.
+max_center2wheel_distance: 1.6
+# The HDL-64E samples a ring every ~0.09 deg, 2x the authors' VLP-32C, so millimetre range
+# noise sums into G twice as fast; 0.05 still puts a 10 cm kerb at l_g < 0.02.
+gradient_label_std: 0.05
+# occlusion_range_margin stays off (the method's ring order): on the real drive the 0.1 m
+# margin (set for the object-benchmark frame with a car close ahead) drops every ring of
+# frame 0 as occluded (tests/test_kitti_raw.py).
+# A real drive ends: frames with less future path than this are skipped (the reason is in
+# the manifest); above it they are labelled with the path there is.
+min_trajectory_length: 30.0
+# HDL-64E: multipath ghosts mirrored below the road (drop points > 3 m below the lidar) and
+# a specified range of 120 m (farther returns dropped).
+scan_min_z: -3.0
+scan_max_range: 120.0
