@@ -5,7 +5,7 @@ collects them into one table: labeler ms per stage, the whole autolabel, CRF ful
 backbone forward per backbone, torch vs onnxruntime per arch, the service's overhead ratio.
 Times are comparable only within one run on one machine: read the ratios.
 
-    python -m bench [--quick] [--only lidar,autolabel,camera,predictor,service] [--json FILE]
+    python -m bench [--quick] [--only lidar,autolabel,camera,predictor,kitti,service] [--json FILE]
 """
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ BENCHES = {
     "camera": ("bench.bench_camera", ["--repeat", "3"], ["--repeat", "1"]),
     "predictor": ("bench.bench_predictor", ["--iters", "3"], ["--iters", "1", "--archs", "lraspp_mobilenet_v3_large",
                                                              "deeplabv3_mobilenet_v3_large"]),
+    "kitti": ("bench.bench_kitti_raw", ["--repeat", "3"], ["--repeat", "1"]),
     "service": ("bench.bench_service", [], ["--latency-n", "60", "--throughput-s", "1", "--memory-n", "300"]),
 }
 
@@ -61,6 +62,12 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
                     f"{al['ratio_to_target']:.2f} x 0.5 s target"))
         out.append(("CRF full vs fast (synthetic)", f"{al['crf_full_ms']:.0f} / {al['crf_fast_ms']:.0f} ms",
                     f"{al['crf_fast_over_full']:.3f}; IoU {100 * al['crf_iou_full']:.2f} / {100 * al['crf_iou_fast']:.2f}"))
+    kit = results.get("kitti")
+    if kit:
+        out.append((f"real drive (KITTI raw, {kit['frames']} frames): read frame", f"{kit['read_ms']:.0f} ms", ""))
+        out.append(("real drive: lidar steps 1-10", f"{kit['lidar_total_ms']:.0f} ms",
+                    f"{kit['lidar_over_baseline']:.2f} x synthetic VLP-32C frame"))
+        out.append(("real drive: whole label", f"{kit['whole_label_ms']:.0f} ms", ""))
     cam = results.get("camera")
     if cam:
         for k, v in _flat(cam).items():

@@ -1,0 +1,128 @@
+"""The real drive (KITTI raw 2011_09_26_drive_0001): milliseconds per frame per stage, one thread.
+
+    python -m bench.bench_kitti_raw [--src DATE_DIR] [--drive NAME] [--repeat 3] [--json FILE]
+
+Default source: the shared drive (../shared/data/kitti-raw-2011_09_26_drive_0001/2011_09_26,
+20 frames, HDL-64E ~121k points per scan, 397x120 images); without it, the two frames in
+tests/data.  Per frame: reading it from disk (scan, rings, image, poses), the lidar stages
+(method steps 1-10, median of ``--repeat`` runs per frame), and the whole label
+(Autolabeler: trajectory, backbone, lidar, camera, fusion, CRF; frames in order so the camera
+prototype is carried).  The baseline, in the same process: the same lidar stages on
+bench_lidar's synthetic VLP-32C frame (0.2 deg, 1224x400), so the ratio says what the
+HDL-64E's twice-as-dense scan costs whatever the machine's load.
+"""
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+SHARED = REPO.parent.parent / "shared" / "data" / "kitti-raw-2011_09_26_drive_0001" / "2011_09_26"
+TESTS = REPO / "tests" / "data" / "kitti-raw-2011_09_26_drive_0001" / "2011_09_26"
+DRIVE = "2011_09_26_drive_0001_sync"
+
+
+def lidar_stages(frame, cfg, repeat: int) -> tuple[dict, float]:
+    """Median ms per lidar stage and of their total over ``repeat`` runs."""
+    from roadtrace.labeler.lidar import lidar_labels
+    from roadtrace.labeler.trajectory import fit_trajectory
+
+    stages: dict[str, list[float]] = {}
+    totals = []
+    for _ in range(repeat):
+        t: dict = {}
+        t0 = time.perf_counter()
+        traj = fit_trajectory(frame, cfg, timings=t)
+        lidar_labels(frame, traj, cfg, timings=t)
+        totals.append(1e3 * (time.perf_counter() - t0))
+        for k, v in t.items():
+            stages.setdefault(k, []).append(1e3 * v)
+    return {k: statistics.median(v) for k, v in stages.items()}, statistics.median(totals)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--src", help="KITTI raw date folder (default: the shared drive, else tests/data)")
+    ap.add_argument("--drive", default=DRIVE)
+    ap.add_argument("--repeat", type=int, default=3, help="lidar-stage runs per frame (median)")
+    ap.add_argument("--json", dest="json_file")
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    from roadtrace.labeler.config import LabelerConfig
+    from roadtrace.labeler.layouts import open_sequence
+    from roadtrace.labeler.pipeline import Autolabeler
+
+    from bench.bench_lidar import synthetic_frame
+
+    src = Path(args.src) if args.src else (SHARED if SHARED.is_dir() else TESTS)
+    seq = open_sequence(src, args.drive)
+    cfg = seq.config
+
+    read_ms, lidar_ms, stage_ms = [], [], {}
+    frames = []
+    for i in range(len(seq)):
+        t0 = time.perf_counter()
+        f = seq[i]
+        read_ms.append(1e3 * (time.perf_counter() - t0))
+        frames.append(f)
+        st, tot = lidar_stages(f, cfg, args.repeat)
+        lidar_ms.append(tot)
+        for k, v in st.items():
+            stage_ms.setdefault(k, []).append(v)
+    base = synthetic_frame(0.2)
+    base_stages, base_ms = lidar_stages(base, LabelerConfig(), max(3, args.repeat))
+
+    lab = Autolabeler(cfg)
+    lab.label(frames[0])  # warm-up: backbone weights, first-call costs
+    lab.reset()
+    whole_ms, label_stage = [], {}
+    for f in frames:
+        t0 = time.perf_counter()
+        out = lab.label(f)
+        whole_ms.append(1e3 * (time.perf_counter() - t0))
+        for k, v in out.timings.items():
+            label_stage.setdefault(k, []).append(1e3 * v)
+
+    med = statistics.median
+    res = {
+        "bench": "kitti_raw", "source": str(src), "drive": args.drive, "frames": len(frames),
+        "threads": 1, "points_per_scan": med([len(f.scan) for f in frames]),
+        "image": [frames[0].height, frames[0].width],
+        "read_ms": med(read_ms),
+        "lidar_stages_ms": {k: med(v) for k, v in stage_ms.items()},
+        "lidar_total_ms": med(lidar_ms),
+        "baseline_synthetic_vlp32c_lidar_ms": base_ms,
+        "lidar_over_baseline": med(lidar_ms) / base_ms,
+        "label_stages_ms": {k: med(v) for k, v in label_stage.items()},
+        "whole_label_ms": med(whole_ms),
+    }
+    print(f"KITTI raw {args.drive}: {len(frames)} frames from {src}, one thread, medians per frame")
+    print(f"  scan {res['points_per_scan']:.0f} points, image {res['image'][1]}x{res['image'][0]}")
+    print(f"  read frame (scan + rings + image + poses) {res['read_ms']:8.1f} ms")
+    for k, v in res["lidar_stages_ms"].items():
+        print(f"  lidar {k:<22s} {v:8.1f} ms")
+    print(f"  lidar steps 1-10 total          {res['lidar_total_ms']:8.1f} ms  "
+          f"= {res['lidar_over_baseline']:.2f} x the synthetic VLP-32C frame ({base_ms:.1f} ms, same process)")
+    for k, v in res["label_stages_ms"].items():
+        print(f"  label {k:<22s} {v:8.1f} ms")
+    print(f"  whole label                     {res['whole_label_ms']:8.1f} ms")
+    if args.json_file:
+        Path(args.json_file).write_text(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
