@@ -142,6 +142,22 @@ def test_pose_reference_is_the_front_axle_centre_through_calib_imu_to_velo(frame
     np.testing.assert_allclose(frame0.calib.gnss2lidar[:2, 3], [1.9, 0.0])
 
 
+def test_reference_poses_carry_the_lever_arm_and_heading():
+    """On zone 32's central meridian (no convergence), heading east (yaw 0) and level: the
+    front-axle point 1.9 m ahead of the lidar is 2.71 m east and 0.32 m south of an IMU that
+    sits 0.81 m behind and 0.32 m left of the lidar; heading north (yaw 90 deg) it is 2.71 m
+    north and 0.32 m east.  Azimuths 90 and 0 degrees."""
+    from roadtrace.labeler.geometry import latlon_to_utm
+
+    T = kitti_raw.rigid(np.eye(3), [-0.81, 0.32, -0.80])  # IMU -> lidar
+    for yaw, want_en, want_az in ((0.0, (2.71, -0.32), 90.0), (np.pi / 2, (0.32, 2.71), 0.0)):
+        R = kitti_raw.oxts_rotation([0.0], [0.0], [yaw])
+        ps = kitti_raw.reference_poses(np.array([49.0]), np.array([9.0]), R, T, np.array([1.9, 0.0, -1.73]))
+        e, n = latlon_to_utm(np.array([49.0, ps.lat[0]]), np.array([9.0, ps.lon[0]]))
+        np.testing.assert_allclose([e[1] - e[0], n[1] - n[0]], want_en, atol=2e-3)
+        assert ps.azimuth[0] == pytest.approx(want_az, abs=1e-6)
+
+
 # ----------------------------------------------------------------------------- trajectory
 def test_fitted_trajectory_of_frame0_lies_on_the_driven_lane(traj0):
     t = traj0
