@@ -56,7 +56,7 @@ def config_from_args(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from roadtrace.labeler.config import ConfigError
+    from roadtrace.core.errors import ConfigError
     from roadtrace.predictor.checkpoint import CheckpointError
 
     from .onnx_export import export_checkpoint

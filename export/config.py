@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
-from roadtrace.labeler.config import ConfigError
+from roadtrace.core.errors import ConfigError
 
 PRECISIONS = ("fp32", "fp16", "int8")
 MIN_OPSET = 13

@@ -13,8 +13,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 
-class ConfigError(ValueError):
-    """A configuration value is unknown, of the wrong type, or out of range."""
+from roadtrace.core.errors import ConfigError  # noqa: F401  (defined once, in core; .field names the key)
 
 
 def _vec3(x, y, z):

@@ -21,8 +21,7 @@ from typing import Callable, Iterator, Sequence as _Seq
 import numpy as np
 
 
-class FrameError(ValueError):
-    """A frame or one of its parts is malformed; the message names the field."""
+from roadtrace.core.errors import FrameError  # noqa: F401  (defined once, in core; .field names the part)
 
 
 def _as_array(name: str, value, shape_tail: tuple[int, ...] | None, dtype) -> np.ndarray:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, fields
 import cv2
 import numpy as np
 
-from roadtrace.labeler.config import ConfigError
+from roadtrace.core.errors import ConfigError
 
 
 def hflip(image: np.ndarray) -> np.ndarray:

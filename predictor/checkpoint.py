@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import io
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Mapping
 
 import torch
+
+from roadtrace.core import atomic
 
 from .models import ARCHS, RoadSegmenter, build_segmenter
 
@@ -80,14 +80,7 @@ def save_checkpoint(path: str | Path, ckpt: Mapping[str, Any]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
     torch.save(dict(ckpt), buf)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.getvalue())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic.write_bytes(path, buf.getvalue())
     return path
 
 

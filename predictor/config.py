@@ -13,7 +13,8 @@ import re
 from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
-from roadtrace.labeler.config import ConfigError, plain_dict
+from roadtrace.core.errors import ConfigError
+from roadtrace.labeler.config import plain_dict
 
 _DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
 

@@ -25,7 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from roadtrace.labeler.config import ConfigError, read_params
+    from roadtrace.core.errors import ConfigError
+    from roadtrace.labeler.config import read_params
     from roadtrace.labeler.layouts import LayoutError
 
     from .predict import PredictError, predict_sequence

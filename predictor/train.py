@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-from roadtrace.labeler.config import ConfigError
+from roadtrace.core.errors import ConfigError
 from roadtrace.core import atomic
 
 from .augment import Augmenter

@@ -61,7 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from roadtrace.labeler.config import ConfigError
+    from roadtrace.core.errors import ConfigError
 
     from .checkpoint import CheckpointError
     from .data import DataError
@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> dict:
-    from roadtrace.labeler.config import ConfigError
+    from roadtrace.core.errors import ConfigError
 
     from .config import from_mapping
     from .train import config_for_resume, train

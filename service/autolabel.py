@@ -21,13 +21,13 @@ import grpc
 import numpy as np
 from google.protobuf import json_format
 
-from roadtrace.labeler.config import ConfigError, LabelerConfig, from_mapping, load_params
-from roadtrace.labeler.frame import Calibration, Frame, FrameError, OriginPoints, PoseStream, Scan
+from roadtrace.core.errors import ConfigError, FrameError, RoadtraceError
+from roadtrace.labeler.config import LabelerConfig, from_mapping, load_params
+from roadtrace.labeler.frame import Calibration, Frame, OriginPoints, PoseStream, Scan
 
 from . import codec, protos
 from .codec import InputError, TooLarge
 from .config import SERVER_KEYS, ServiceConfig
-from .config import ConfigError as ServiceConfigError
 from .rpc import Stats, abort_input, check_deadline, enum_value
 
 pb = protos.load("autolabel_pb2")
@@ -59,17 +59,18 @@ def check_pipeline(cfg: LabelerConfig, components: tuple[str, ...]) -> None:
 
             known = list_backbones()
         except ImportError as e:
-            raise ServiceConfigError(f"features: the camera backbones cannot be imported ({e})") from None
+            raise ConfigError(f"features: the camera backbones cannot be imported ({e})") from None
         if cfg.features not in known:
-            raise ServiceConfigError(f"features: unknown backbone {cfg.features!r} (known: {', '.join(known)})")
+            raise ConfigError(f"features: unknown backbone {cfg.features!r} (known: {', '.join(known)})")
     if importlib.util.find_spec("roadtrace.labeler.pipeline") is None:
-        raise ServiceConfigError("components: the labeler pipeline (labeler.pipeline) is not installed")
+        raise ConfigError("components: the labeler pipeline (labeler.pipeline) is not installed")
 
 
-def _retag(err: ValueError, prefix: str = "") -> InputError:
-    """A labeler error ("field: what") as an InputError on the wire field prefix + field."""
-    field, sep, msg = str(err).partition(": ")
-    return InputError(prefix + field, msg) if sep else InputError(prefix.rstrip(".") or "request", str(err))
+def _retag(err: RoadtraceError, prefix: str = "") -> InputError:
+    """A labeler error (its ``.field`` and reason) as an InputError on the wire field prefix + field."""
+    if err.field:
+        return InputError(prefix + err.field, err.reason())
+    return InputError(prefix.rstrip(".") or "request", str(err))
 
 
 @dataclass(frozen=True)
@@ -119,7 +120,7 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
             if self.config.features:
                 base = from_mapping({"features": self.config.features}, base=base)
         except ConfigError as e:  # the labeler's, naming the key
-            raise ServiceConfigError(f"params: {e}") from None
+            raise ConfigError(f"params: {e}") from None
         self.base = base
         self.factory = factory or pipeline_factory(self.config.components, self.config.crf)
         self.stats = Stats("calls", "frames", "failed_frames", "active_calls")

@@ -101,7 +101,7 @@ def _read_params(path: Path | None) -> dict | None:
 def _autolabel(args) -> int:
     import grpc
 
-    from roadtrace.labeler.config import ConfigError as LabelerConfigError
+    from roadtrace.core.errors import ConfigError as LabelerConfigError
     from roadtrace.labeler.layouts import open_sequence
 
     from . import codec

@@ -10,8 +10,9 @@ from __future__ import annotations
 import struct
 
 import cv2
-import grpc
 import numpy as np
+
+from roadtrace.core.errors import InputError  # noqa: F401  (defined once, in core)
 
 # Enum values of roadtrace.v1 (segmentation.proto).
 PIXEL_FORMAT_RGB8, PIXEL_FORMAT_BGR8, PIXEL_FORMAT_GRAY8 = 1, 2, 3
@@ -22,20 +23,10 @@ _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
-class InputError(ValueError):
-    """Malformed input; ``str(e)`` is ``"<field>: <what is wrong>"``."""
-
-    code = grpc.StatusCode.INVALID_ARGUMENT
-
-    def __init__(self, field: str, message: str):
-        super().__init__(f"{field}: {message}")
-        self.field = field
-
-
 class TooLarge(InputError):
     """Well-formed input beyond a configured limit."""
 
-    code = grpc.StatusCode.RESOURCE_EXHAUSTED
+    status = "RESOURCE_EXHAUSTED"
 
 
 # --------------------------------------------------------------------------- images in

@@ -14,8 +14,7 @@ TOKEN_ENV = "ROADTRACE_TOKEN"
 MiB = 1024 * 1024
 
 
-class ConfigError(ValueError):
-    """A service setting is of the wrong type or out of range; the message names it."""
+from roadtrace.core.errors import ConfigError  # noqa: F401  (the one ConfigError; .field names the setting)
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ _OUTPUT_TYPES = {"probability": "FP32", "mask": "UINT8"}
 
 
 class UnknownModel(InputError):
-    code = grpc.StatusCode.NOT_FOUND
+    status = "NOT_FOUND"
 
 
 def _server_version() -> str:

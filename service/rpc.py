@@ -52,8 +52,13 @@ def check_deadline(context, what: str) -> None:
         context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, f"deadline exceeded before {what}")
 
 
+def status_code(err: InputError) -> grpc.StatusCode:
+    """The gRPC status of an input error (``err.status`` names it)."""
+    return grpc.StatusCode[err.status]
+
+
 def abort_input(context, err: InputError, prefix: str = "") -> None:
-    context.abort(err.code, f"{prefix}{err}")
+    context.abort(status_code(err), f"{prefix}{err}")
 
 
 def enum_value(value: int, allowed: tuple[int, ...], field: str) -> int:

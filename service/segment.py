@@ -11,7 +11,7 @@ from . import codec, protos
 from .codec import InputError
 from .config import ServiceConfig
 from .model import Segmenter
-from .rpc import Stats, abort_input, check_deadline, enum_value
+from .rpc import Stats, abort_input, check_deadline, enum_value, status_code
 
 pb = protos.load("segmentation_pb2")
 pb_grpc = protos.load("segmentation_pb2_grpc")
@@ -66,7 +66,7 @@ class SegmentServicer(pb_grpc.RoadSegmentationServicer):
                     self.stats.add("rejected")
                     yield pb.SegmentResponse(
                         id=req.id, index=i,
-                        error=pb.Error(code=e.code.value[0], message=f"requests[{i}].{e}"),
+                        error=pb.Error(code=status_code(e).value[0], message=f"requests[{i}].{e}"),
                     )
 
     def GetModelInfo(self, request, context):
