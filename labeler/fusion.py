@@ -21,12 +21,10 @@ How the components combine (the pipeline's job; this module gives the pieces):
 """
 from __future__ import annotations
 
-from typing import Iterable, Sequence
+from typing import Sequence
 
 import numpy as np
 
-COMPONENT_LETTERS = {"C": "camera", "H": "height", "G": "gradient"}
-COMPONENTS = ("camera", "height", "gradient")
 FUSION_MODES = ("mean", "confidence")
 CONFIDENCE_CAMERA_WEIGHT = 0.5
 
@@ -88,21 +86,3 @@ def fuse_lidar_camera(l_lidar: np.ndarray | None, l_cam: np.ndarray | None,
         return fuse_labels([l_lidar, l_cam], unknown=unknown)
     return confidence_fusion(l_lidar, l_cam, unknown=unknown)
 
-
-def parse_components(spec: str | Iterable[str]) -> tuple[str, ...]:
-    """``"C+H+G"`` (or ``["camera", "height"]``) -> canonical component names, in order C, H, G."""
-    if isinstance(spec, str):
-        parts = [p.strip() for p in spec.replace(",", "+").split("+") if p.strip()]
-    else:
-        parts = [str(p).strip() for p in spec]
-    if not parts:
-        raise FusionError("components: empty, expected some of C, H, G")
-    names = set()
-    for p in parts:
-        name = COMPONENT_LETTERS.get(p.upper(), p.lower())
-        if name not in COMPONENTS:
-            raise FusionError(
-                f"components: unknown component {p!r} (known: C/camera, H/height, G/gradient)"
-            )
-        names.add(name)
-    return tuple(c for c in COMPONENTS if c in names)

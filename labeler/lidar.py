@@ -26,6 +26,8 @@ from typing import Iterable
 
 import numpy as np
 
+from roadtrace.core.components import LIDAR_COMPONENTS, parse_components
+
 from .config import LabelerConfig
 from .frame import Frame
 from .trajectory import Trajectory, _Stopwatch
@@ -437,14 +439,13 @@ class LidarLabels:
         return np.isfinite(self.pixel)
 
 
-_COMPONENTS = ("height", "gradient")
 
 
 def lidar_labels(
     frame: Frame,
     traj: Trajectory,
     cfg: LabelerConfig,
-    components: Iterable[str] = _COMPONENTS,
+    components: Iterable[str] = LIDAR_COMPONENTS,
     method: str = "rings",
     timings: dict | None = None,
 ) -> LidarLabels:
@@ -456,10 +457,7 @@ def lidar_labels(
     seconds per stage, for benchmarks.
     """
     sw = _Stopwatch(timings)
-    comps = tuple(components)
-    bad = [c for c in comps if c not in _COMPONENTS]
-    if not comps or bad:
-        raise ValueError(f"components: expected a non-empty subset of {_COMPONENTS}, got {comps}")
+    comps = parse_components(components, allowed=LIDAR_COMPONENTS)
     if not isinstance(traj, Trajectory):
         raise TypeError(f"traj: expected labeler.trajectory.Trajectory, got {type(traj).__name__}")
     pts = frame.scan.points

@@ -12,19 +12,14 @@ from typing import Iterable, Sequence as _Seq
 
 import numpy as np
 
+from roadtrace.core.components import CAMERA, COMPONENTS, parse_components
+
 from .config import LabelerConfig
 from .crf import binary_label
 from .fusion import fuse_lidar_camera
 from .geometry import project_points
 from .lidar import LidarLabels, lidar_labels
 from .trajectory import Trajectory, fit_trajectory
-
-COMPONENTS = ("camera", "height", "gradient")
-
-
-class PipelineError(ValueError):
-    """Bad pipeline settings; the message names the setting."""
-
 
 @dataclass
 class FrameLabels:
@@ -75,14 +70,6 @@ class FrameLabels:
     _ext: np.ndarray = field(default=None, repr=False)
 
 
-def check_components(components: Iterable[str]) -> tuple[str, ...]:
-    comps = tuple(components)
-    bad = [c for c in comps if c not in COMPONENTS]
-    if not comps or bad:
-        raise PipelineError(f"components: expected a non-empty subset of {COMPONENTS}, got {comps}")
-    return tuple(c for c in COMPONENTS if c in comps)
-
-
 class Autolabeler:
     """Label frames of a sequence in order.
 
@@ -94,11 +81,11 @@ class Autolabeler:
     def __init__(self, config: LabelerConfig | None = None, components: Iterable[str] = COMPONENTS,
                  crf: bool = True, backbone=None):
         self.config = config or LabelerConfig()
-        self.components = check_components(components)
-        self.lidar_components = tuple(c for c in self.components if c != "camera")
+        self.components = parse_components(components)
+        self.lidar_components = tuple(c for c in self.components if c != CAMERA)
         self.crf = bool(crf)
         self.camera = None
-        if "camera" in self.components:
+        if CAMERA in self.components:
             from .camera.label import CameraLabeler
 
             self.camera = CameraLabeler(backbone, self.config)  # scoring etc. from the config

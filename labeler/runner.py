@@ -32,11 +32,12 @@ from typing import Mapping, Sequence as _Seq
 
 import numpy as np
 
-from .config import LabelerConfig
 from roadtrace.core import atomic
+from roadtrace.core.components import COMPONENTS, parse_components  # noqa: F401  (parse_components: runner_cli)
+
+from .config import LabelerConfig
 from .layouts import open_sequence
 
-ALL_COMPONENTS = ("camera", "height", "gradient")
 SUBDIRS = ("labels", "soft", "overlays")
 
 
@@ -51,7 +52,7 @@ class RunSpec:
     source: str
     seq: str | None
     overrides: Mapping
-    components: tuple[str, ...] = ALL_COMPONENTS
+    components: tuple[str, ...] = COMPONENTS
     crf: bool = True
 
     def key(self, config: LabelerConfig) -> dict:
@@ -61,16 +62,6 @@ class RunSpec:
             "components": list(self.components),
             "crf": bool(self.crf),
         }
-
-
-def parse_components(text: str) -> tuple[str, ...]:
-    parts = tuple(p.strip() for p in text.split(",") if p.strip())
-    bad = [p for p in parts if p not in ALL_COMPONENTS]
-    if not parts or bad:
-        raise RunnerError(
-            f"--components: {', '.join(bad) or 'empty'} not among {', '.join(ALL_COMPONENTS)}"
-        )
-    return tuple(c for c in ALL_COMPONENTS if c in parts)
 
 
 def versions() -> dict:

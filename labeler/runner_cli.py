@@ -25,7 +25,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from .config import ConfigError, from_mapping, read_params
     from .layouts import LayoutError
-    from .runner import RunnerError, RunSpec, autolabel_sequence, parse_components
+    from roadtrace.core.components import parse_components
+
+    from .runner import RunnerError, RunSpec, autolabel_sequence
 
     try:
         if args.workers < 1:

@@ -6,15 +6,14 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-AUTOLABEL_COMPONENTS = ("camera", "height", "gradient")
+from roadtrace.core.components import COMPONENTS as AUTOLABEL_COMPONENTS, parse_components
+from roadtrace.core.errors import ConfigError  # noqa: F401  (the one ConfigError; .field names the setting)
+
 # Labeler params that name backbones, files and devices on the server: never set per call.
 SERVER_KEYS = ("features", "features_checkpoint", "features_device", "features_batch_size",
                "features_layers", "features_stride", "features_normalization")
 TOKEN_ENV = "ROADTRACE_TOKEN"
 MiB = 1024 * 1024
-
-
-from roadtrace.core.errors import ConfigError  # noqa: F401  (the one ConfigError; .field names the setting)
 
 
 @dataclass(frozen=True)
@@ -115,10 +114,7 @@ def _validate(cfg: ServiceConfig) -> None:
         raise ConfigError(f"kserve_model_name: expected a non-empty string, got {cfg.kserve_model_name!r}")
     if not cfg.providers or not all(isinstance(p, str) and p for p in cfg.providers):
         raise ConfigError(f"providers: expected one or more provider names, got {cfg.providers!r}")
-    if not cfg.components or not all(c in AUTOLABEL_COMPONENTS for c in cfg.components):
-        raise ConfigError(f"components: must be a non-empty subset of {AUTOLABEL_COMPONENTS}, got {cfg.components!r}")
-    if len(set(cfg.components)) != len(cfg.components):
-        raise ConfigError(f"components: listed twice in {cfg.components!r}")
+    object.__setattr__(cfg, "components", parse_components(cfg.components))
 
 
 def read_token(path: str | None) -> str | None:

@@ -20,7 +20,6 @@ from roadtrace.labeler.fusion import (
     confidence_fusion,
     fuse_labels,
     fuse_lidar_camera,
-    parse_components,
 )
 from roadtrace.labeler.metrics import confusion
 
@@ -69,14 +68,6 @@ def test_confidence_fusion_by_hand():
         fuse_lidar_camera(lidar, cam, mode="max")
     with pytest.raises(FusionError, match="camera_weight"):
         confidence_fusion(lidar, cam, camera_weight=0.0)
-
-
-def test_component_names_for_the_ablation():
-    assert parse_components("C+H+G") == ("camera", "height", "gradient")
-    assert parse_components("g+c") == ("camera", "gradient")
-    assert parse_components(["height"]) == ("height",)
-    with pytest.raises(FusionError, match="unknown component 'X'"):
-        parse_components("C+X")
 
 
 # --------------------------------------------------------------------------- CRF

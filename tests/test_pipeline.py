@@ -9,7 +9,8 @@ import pytest
 from roadtrace.labeler.frame import PoseStream
 from roadtrace.labeler.layouts import open_sequence
 from roadtrace.labeler.metrics import confusion
-from roadtrace.labeler.pipeline import Autolabeler, PipelineError
+from roadtrace.core.errors import ConfigError
+from roadtrace.labeler.pipeline import Autolabeler
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +41,7 @@ def test_components_and_no_crf(seq):
     np.testing.assert_array_equal(lidar_only.mask, np.nan_to_num(lidar_only.lidar, nan=0) > 0.5)
     cam_only = Autolabeler(seq.config, components=("camera",), crf=False).label(f)
     assert cam_only.lidar is None and cam_only.point_labels is None
-    with pytest.raises(PipelineError, match="components"):
+    with pytest.raises(ConfigError, match="components: unknown component 'sonar'"):
         Autolabeler(seq.config, components=("camera", "sonar"))
 
 

@@ -11,7 +11,9 @@ import pytest
 
 from roadtrace.core import atomic
 from roadtrace.labeler.layouts import open_sequence
-from roadtrace.labeler.runner import RunnerError, RunSpec, autolabel_sequence, parse_components
+from roadtrace.core.components import parse_components
+from roadtrace.core.errors import ConfigError
+from roadtrace.labeler.runner import RunnerError, RunSpec, autolabel_sequence
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -112,8 +114,9 @@ def test_interrupted_run_leaves_no_partial_file(small_suburb, tmp_path, monkeypa
 
 
 def test_bad_requests():
-    with pytest.raises(RunnerError, match="--components: colour"):
+    with pytest.raises(ConfigError, match="components: unknown component 'colour'") as ei:
         parse_components("camera,colour")
+    assert ei.value.field == "components"
     assert parse_components("gradient,height") == ("height", "gradient")
 
 

@@ -1,0 +1,76 @@
+"""roadtrace.core: the shared definitions (errors, components, metrics, contract, device)."""
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+
+from roadtrace.core.components import COMPONENTS, LIDAR_COMPONENTS, format_components, parse_components
+from roadtrace.core.errors import ConfigError, FrameError, InputError, RoadtraceError
+
+
+# --------------------------------------------------------------------------- errors
+def test_errors_carry_the_field():
+    e = FrameError("calibration.camera_matrix", "focal lengths must be positive")
+    assert str(e) == "calibration.camera_matrix: focal lengths must be positive"
+    assert e.field == "calibration.camera_matrix" and e.reason() == "focal lengths must be positive"
+    one = ConfigError("crf_scale: must be in (0, 1], got 2")  # the one-argument spelling
+    assert one.field == "crf_scale" and one.reason() == "must be in (0, 1], got 2"
+    assert ConfigError("no field here").field is None
+    assert InputError("image.raw", "empty").status == "INVALID_ARGUMENT"
+    assert all(issubclass(c, RoadtraceError) and issubclass(c, ValueError)
+               for c in (FrameError, ConfigError, InputError))
+    back = pickle.loads(pickle.dumps(e))  # worker processes send errors back pickled
+    assert type(back) is FrameError and back.field == e.field and str(back) == str(e)
+
+
+def test_one_config_error_class_everywhere():
+    from roadtrace.labeler.config import ConfigError as labeler_error
+    from roadtrace.labeler.frame import FrameError as frame_error
+    from roadtrace.service.config import ConfigError as service_error
+
+    assert labeler_error is ConfigError and service_error is ConfigError and frame_error is FrameError
+
+
+def test_labeler_errors_map_to_wire_fields_by_field():
+    from roadtrace.service.autolabel import _retag
+
+    e = _retag(FrameError("calibration.extrinsics", "not rigid"), "frames[2].")
+    assert e.field == "frames[2].calibration.extrinsics" and str(e).endswith(": not rigid")
+    # a message whose text has ": " inside the reason keeps it whole
+    e = _retag(ConfigError("crf_mode", "must be one of ('full', 'fast'): got 'x'"), "params.")
+    assert e.field == "params.crf_mode" and e.reason() == "must be one of ('full', 'fast'): got 'x'"
+    assert _retag(FrameError("no field"), "params.").field == "params"
+
+
+# --------------------------------------------------------------------------- components
+@pytest.mark.parametrize("spec, want", [
+    ("camera,height,gradient", COMPONENTS),
+    ("gradient, camera", ("camera", "gradient")),
+    (["height"], ("height",)),
+    (["camera,height", "gradient"], COMPONENTS),  # `serve autolabel --components` word list
+    (("gradient", "height"), LIDAR_COMPONENTS),
+])
+def test_parse_components(spec, want):
+    assert parse_components(spec) == want
+    assert parse_components(format_components(want)) == want
+
+
+@pytest.mark.parametrize("spec, match", [
+    ("camera,sky", "unknown component 'sky'"),
+    ("", "empty"),
+    (" , ", "empty"),
+    ("camera,camera", "'camera' named twice"),
+    ("C+H+G", "unknown component 'C\\+H\\+G'"),
+    ([1], "expected component names"),
+])
+def test_parse_components_rejects_by_name(spec, match):
+    with pytest.raises(ConfigError, match=match) as ei:
+        parse_components(spec)
+    assert ei.value.field == "components"
+
+
+def test_lidar_components_refuse_the_camera():
+    with pytest.raises(ConfigError, match="unknown component 'camera'"):
+        parse_components(["camera"], allowed=LIDAR_COMPONENTS)
