@@ -26,7 +26,7 @@ from .config import LabelerConfig
 from .crf import binary_label, threshold_label
 from .fusion import fuse_lidar_camera
 from .lidar import lidar_labels, point_pixel_label
-from .metrics import Confusion, confusion
+from roadtrace.core.metrics import Confusion, confusion
 from .trajectory import fit_trajectory
 
 # "C" is the camera taught by no lidar cue; "C|X" the camera taught by lidar cue X.

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .metrics import Confusion, MetricsError, confusion, scores
+from roadtrace.core import atomic
+from roadtrace.core.metrics import Confusion, MetricsError, confusion, scores
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,17 +37,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def read_mask_png(path: Path, frame: str) -> np.ndarray:
-    """A 0/255 (or 0/1) single-channel PNG -> (H, W) bool."""
-    import cv2
-
-    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if m is None:
-        raise MetricsError(f"frame {frame}: cannot read {path} as an image")
-    if m.ndim == 3:
-        if not all(np.array_equal(m[..., 0], m[..., c]) for c in range(1, min(m.shape[2], 3))):
-            raise MetricsError(f"frame {frame}: {path} is a colour image, not a mask")
-        m = m[..., 0]
-    return m > (127 if m.max() > 1 else 0)
+    """A 0/255 (or 0/1) single-channel PNG -> (H, W) bool (``core.atomic.read_mask``)."""
+    try:
+        return atomic.read_mask(path, what=f"frame {frame}")
+    except (ValueError, FileNotFoundError) as e:
+        raise MetricsError(str(e)) from None
 
 
 def _pngs(d: Path) -> dict[str, Path]:

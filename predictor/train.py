@@ -15,7 +15,6 @@ import math
 import random
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -26,6 +25,7 @@ from torch.utils.data import DataLoader
 
 from roadtrace.core.errors import ConfigError
 from roadtrace.core import atomic
+from roadtrace.core.metrics import Confusion, confusion
 
 from .augment import Augmenter
 from .checkpoint import CheckpointError, load_checkpoint, make_checkpoint, save_checkpoint
@@ -45,38 +45,6 @@ def resolve_device(name: str) -> torch.device:
     if dev.type == "mps" and not torch.backends.mps.is_available():
         raise ConfigError("device: mps requested but not available")
     return dev
-
-
-# --- metrics -----------------------------------------------------------------------------
-
-
-@dataclass
-class Counts:
-    """TP / FP / FN summed over frames; IoU = TP / (TP + FP + FN) (1 when both are empty)."""
-
-    tp: int = 0
-    fp: int = 0
-    fn: int = 0
-
-    def add(self, pred: torch.Tensor, target: torch.Tensor) -> None:
-        pred, target = pred.bool(), target.bool()
-        self.tp += int((pred & target).sum())
-        self.fp += int((pred & ~target).sum())
-        self.fn += int((~pred & target).sum())
-
-    def iou(self) -> float:
-        union = self.tp + self.fp + self.fn
-        return self.tp / union if union else 1.0
-
-    def precision(self) -> float:
-        return self.tp / (self.tp + self.fp) if self.tp + self.fp else 1.0
-
-    def recall(self) -> float:
-        return self.tp / (self.tp + self.fn) if self.tp + self.fn else 1.0
-
-    def f1(self) -> float:
-        d = 2 * self.tp + self.fp + self.fn
-        return 2 * self.tp / d if d else 1.0
 
 
 def dice_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1.0) -> torch.Tensor:
@@ -100,7 +68,7 @@ def evaluate(seg: RoadSegmenter, loader: DataLoader, device: torch.device, thres
     from tqdm import tqdm
 
     seg.eval()
-    auto, gt, mixed = Counts(), Counts(), Counts()
+    auto = gt = mixed = Confusion(0, 0, 0)
     losses, frames, with_gt = [], 0, 0
     logit_threshold = math.log(threshold / (1 - threshold))
     for batch in tqdm(loader, desc="validate", leave=False, disable=not progress, file=sys.stderr):
@@ -111,23 +79,24 @@ def evaluate(seg: RoadSegmenter, loader: DataLoader, device: torch.device, thres
         pred = (logits > logit_threshold).cpu()
         labels = labels.cpu() > 0.5
         has = batch["has_gt"].bool()
-        auto.add(pred, labels)
+        auto = auto + confusion(pred.numpy(), labels.numpy())
         if has.any():
-            gt.add(pred[has], batch["gt"][has] > 0)
+            gt = gt + confusion(pred[has].numpy(), (batch["gt"][has] > 0).numpy())
         target = torch.where(has.view(-1, 1, 1), batch["gt"] > 0, labels)
-        mixed.add(pred, target)
+        mixed = mixed + confusion(pred.numpy(), target.numpy())
         frames += len(images)
         with_gt += int(has.sum())
     on = "gt" if with_gt == frames else ("autolabel" if with_gt == 0 else "gt+autolabel")
     main = gt if with_gt == frames else (auto if with_gt == 0 else mixed)
+    s = main.scores()
     return {
-        "val_iou": main.iou(),
+        "val_iou": s["iou"],
         "val_iou_on": on,
-        "val_precision": main.precision(),
-        "val_recall": main.recall(),
-        "val_f1": main.f1(),
-        "val_iou_gt": gt.iou() if with_gt else None,
-        "val_iou_autolabel": auto.iou(),
+        "val_precision": s["precision"],
+        "val_recall": s["recall"],
+        "val_f1": s["f1"],
+        "val_iou_gt": gt.scores()["iou"] if with_gt else None,
+        "val_iou_autolabel": auto.scores()["iou"],
         "val_loss": sum(losses) / max(frames, 1),
         "val_frames": frames,
         "val_frames_with_gt": with_gt,

@@ -12,6 +12,7 @@ import struct
 import cv2
 import numpy as np
 
+from roadtrace.core import atomic
 from roadtrace.core.errors import InputError  # noqa: F401  (defined once, in core)
 
 # Enum values of roadtrace.v1 (segmentation.proto).
@@ -200,10 +201,13 @@ def read_mask(msg) -> np.ndarray:
         if len(msg.data) != h * w:
             raise InputError("mask.data", f"{len(msg.data)} bytes for a {h}x{w} mask")
         return np.frombuffer(msg.data, np.uint8).reshape(h, w) != 0
-    img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_GRAYSCALE)
-    if img is None or img.shape != (h, w):
+    try:
+        m = atomic.decode_mask(bytes(msg.data), what="mask.data")
+    except ValueError:
+        m = None
+    if m is None or m.shape != (h, w):
         raise InputError("mask.data", f"not a {h}x{w} PNG mask")
-    return img > 127
+    return m
 
 
 def read_soft(msg) -> np.ndarray:

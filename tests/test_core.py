@@ -74,3 +74,55 @@ def test_parse_components_rejects_by_name(spec, match):
 def test_lidar_components_refuse_the_camera():
     with pytest.raises(ConfigError, match="unknown component 'camera'"):
         parse_components(["camera"], allowed=LIDAR_COMPONENTS)
+
+
+# --------------------------------------------------------------------------- metrics
+def test_training_validation_scores_like_evaluate():
+    """predictor.train.evaluate scores with core.metrics: an empty prediction of a frame with
+    road is precision 0 (it was 1.0 in training and 0.0 in `evaluate` before), and the IoU
+    matches ``scores`` of the summed counts."""
+    torch = pytest.importorskip("torch")
+    from roadtrace.core.metrics import scores
+    from roadtrace.predictor.train import evaluate
+
+    class Constant(torch.nn.Module):
+        def __init__(self, logit):
+            super().__init__()
+            self.logit = logit
+
+        def forward(self, x):
+            return torch.full((x.shape[0], x.shape[2], x.shape[3]), self.logit)
+
+    label = torch.zeros(2, 4, 4)
+    label[:, :, :2] = 1.0  # 16 road pixels
+    batch = {"image": torch.zeros(2, 3, 4, 4), "label": label, "has_gt": torch.tensor([False, False]),
+             "gt": torch.zeros(2, 4, 4)}
+    nothing = evaluate(Constant(-20.0), [batch], torch.device("cpu"), threshold=0.5)
+    assert nothing["val_precision"] == 0.0 and nothing["val_recall"] == 0.0 and nothing["val_iou"] == 0.0
+    assert nothing["val_precision"] == scores(0, 0, 16)["precision"]
+    everything = evaluate(Constant(20.0), [batch], torch.device("cpu"), threshold=0.5)
+    assert everything["val_iou"] == pytest.approx(scores(16, 16, 0)["iou"]) == pytest.approx(0.5)
+    assert everything["val_recall"] == 1.0 and everything["val_precision"] == pytest.approx(0.5)
+
+
+# --------------------------------------------------------------------------- the mask reader
+def test_one_mask_reader(tmp_path):
+    from roadtrace.core import atomic
+
+    m = np.zeros((3, 4), np.uint8)
+    m[1, 1:3] = 255
+    want = m > 0
+    assert np.array_equal(atomic.decode_mask(atomic.encode_png(m, rgb=False)), want)
+    assert np.array_equal(atomic.decode_mask(atomic.encode_png((m > 0).astype(np.uint8), rgb=False)), want)  # 0/1
+    grey3 = np.repeat(m[:, :, None], 3, axis=2)  # a grey mask saved as RGB is fine
+    assert np.array_equal(atomic.decode_mask(atomic.encode_png(grey3)), want)
+    colour = grey3.copy()
+    colour[0, 0] = (255, 0, 0)
+    with pytest.raises(ValueError, match="gt: a colour image, not a mask"):
+        atomic.decode_mask(atomic.encode_png(colour), what="gt")
+    with pytest.raises(ValueError, match="not a readable image"):
+        atomic.decode_mask(b"not a png")
+    atomic.write_png(tmp_path / "m.png", m, rgb=False)
+    assert np.array_equal(atomic.read_mask(tmp_path / "m.png"), want)
+    with pytest.raises(FileNotFoundError, match="missing file"):
+        atomic.read_mask(tmp_path / "none.png")

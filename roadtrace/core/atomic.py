@@ -58,17 +58,13 @@ def write_npz(path: str | Path, **arrays: np.ndarray) -> None:
     write_bytes(path, buf.getvalue())
 
 
-def read_png(path: str | Path, rgb: bool = True, what: str = "image") -> np.ndarray:
-    """Read a PNG/JPEG as uint8; 3-channel images come back RGB. Errors name the file."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{what}: missing file {path}")
-    data = np.fromfile(str(path), dtype=np.uint8)
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+def decode_image(data: bytes, rgb: bool = True, what: str = "image") -> np.ndarray:
+    """PNG/JPEG bytes -> uint8 array; 3-channel images come back RGB (alpha dropped)."""
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise ValueError(f"{what}: {path} is not a readable image")
+        raise ValueError(f"{what}: not a readable image")
     if img.dtype != np.uint8:
-        raise ValueError(f"{what}: {path} must be 8-bit, got {img.dtype}")
+        raise ValueError(f"{what}: must be 8-bit, got {img.dtype}")
     if img.ndim == 3:
         if img.shape[2] == 4:
             img = img[:, :, :3]
@@ -77,9 +73,31 @@ def read_png(path: str | Path, rgb: bool = True, what: str = "image") -> np.ndar
     return img
 
 
-def read_mask(path: str | Path, what: str = "mask") -> np.ndarray:
-    """Read a 0/255 (or 0/1) mask PNG as bool (H, W)."""
-    m = read_png(path, rgb=False, what=what)
+def read_png(path: str | Path, rgb: bool = True, what: str = "image") -> np.ndarray:
+    """Read a PNG/JPEG as uint8; 3-channel images come back RGB. Errors name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what}: missing file {path}")
+    return decode_image(np.fromfile(str(path), dtype=np.uint8).tobytes(), rgb=rgb, what=f"{what}: {path}")
+
+
+def decode_mask(data: bytes, what: str = "mask") -> np.ndarray:
+    """The one mask reader: PNG bytes of a 0/255 (or 0/1) mask -> bool (H, W).
+
+    Road is > 127, or > 0 in a mask whose maximum is 1.  A 3-channel PNG is accepted only
+    when its channels are equal (a grey mask saved as RGB); a colour image is an error.
+    """
+    m = decode_image(data, rgb=False, what=what)
     if m.ndim == 3:
+        if not all(np.array_equal(m[..., 0], m[..., c]) for c in range(1, m.shape[2])):
+            raise ValueError(f"{what}: a colour image, not a mask")
         m = m[:, :, 0]
     return m > (127 if m.max() > 1 else 0)
+
+
+def read_mask(path: str | Path, what: str = "mask") -> np.ndarray:
+    """Read a mask PNG file as bool (H, W) (``decode_mask``). Errors name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what}: missing file {path}")
+    return decode_mask(np.fromfile(str(path), dtype=np.uint8).tobytes(), what=f"{what}: {path}")
