@@ -7,8 +7,9 @@ sum of the colour channels / 255, with unequal weights so a colour-order mistake
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
+
+from roadtrace.core.contract import INPUT, MASK, PROBABILITY, metadata_props
 
 REFERENCE_WEIGHTS = (0.6, 0.3, 0.1)  # R, G, B
 
@@ -22,12 +23,12 @@ def reference_model(path: str | Path, h: int, w: int, threshold: float = 0.5,
     from onnx import TensorProto, helper
 
     nodes = [
-        helper.make_node("Cast", ["image"], ["x"], to=TensorProto.FLOAT),
+        helper.make_node("Cast", [INPUT], ["x"], to=TensorProto.FLOAT),
         helper.make_node("Mul", ["x", "w"], ["xw"]),
         helper.make_node("ReduceSum", ["xw", "axes"], ["s"], keepdims=0),
-        helper.make_node("Div", ["s", "k255"], ["probability"]),
-        helper.make_node("Greater", ["probability", "thr"], ["b"]),
-        helper.make_node("Cast", ["b"], ["mask"], to=TensorProto.UINT8),
+        helper.make_node("Div", ["s", "k255"], [PROBABILITY]),
+        helper.make_node("Greater", [PROBABILITY, "thr"], ["b"]),
+        helper.make_node("Cast", ["b"], [MASK], to=TensorProto.UINT8),
     ]
     inits = [
         helper.make_tensor("w", TensorProto.FLOAT, [3], list(weights)),
@@ -37,20 +38,14 @@ def reference_model(path: str | Path, h: int, w: int, threshold: float = 0.5,
     ]
     graph = helper.make_graph(
         nodes, "road_contract_reference",
-        [helper.make_tensor_value_info("image", TensorProto.UINT8, [batch, h, w, 3])],
-        [helper.make_tensor_value_info("probability", TensorProto.FLOAT, [batch, h, w]),
-         helper.make_tensor_value_info("mask", TensorProto.UINT8, [batch, h, w])],
+        [helper.make_tensor_value_info(INPUT, TensorProto.UINT8, [batch, h, w, 3])],
+        [helper.make_tensor_value_info(PROBABILITY, TensorProto.FLOAT, [batch, h, w]),
+         helper.make_tensor_value_info(MASK, TensorProto.UINT8, [batch, h, w])],
         initializer=inits,
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
-    meta = {
-        "roadtrace.input_height": str(h), "roadtrace.input_width": str(w),
-        "roadtrace.color_order": "RGB", "roadtrace.layout": "NHWC",
-        "roadtrace.threshold": str(threshold), "roadtrace.arch": arch,
-        "roadtrace.trained_on": json.dumps([]), "roadtrace.precision": "fp32",
-        "roadtrace.version": "reference",
-    }
+    meta = metadata_props(h, w, threshold, arch, [], "fp32", "reference")
     meta.update(props or {})
     helper.set_model_props(model, {k: v for k, v in meta.items() if v is not None})
     onnx.checker.check_model(model)

@@ -19,7 +19,6 @@ directory beside it and renamed into place last.
 """
 from __future__ import annotations
 
-import json
 import os
 import sys
 import tempfile
@@ -31,6 +30,8 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from roadtrace.core import contract
+from roadtrace.core.contract import CONTRACT_VERSION
 from roadtrace.predictor.checkpoint import load_checkpoint, model_from_checkpoint, threshold_of, trained_on_names
 from roadtrace.predictor.models import ContractSegmenter, RoadSegmenter
 
@@ -40,7 +41,6 @@ from .verify import (
     VerificationError, check_contract, compare_onnx, compare_torch, load_frames, synthetic_frames,
 )
 
-CONTRACT_VERSION = "1"
 
 
 def roadtrace_version() -> str:
@@ -61,23 +61,14 @@ def metadata_for(ckpt: dict, height: int, width: int, threshold: float, precisio
                  dynamic_batch: bool) -> dict[str, str]:
     """The contract's metadata props (all strings) plus a few informative extras."""
     metrics = ckpt.get("metrics") or {}
-    props = {
-        "roadtrace.input_height": str(height),
-        "roadtrace.input_width": str(width),
-        "roadtrace.color_order": "RGB",
-        "roadtrace.layout": "NHWC",
-        "roadtrace.threshold": repr(float(threshold)),
-        "roadtrace.arch": str(ckpt["arch"]),
-        "roadtrace.trained_on": json.dumps(trained_on_names(ckpt)),
-        "roadtrace.precision": precision,
-        "roadtrace.version": roadtrace_version(),
+    props = contract.metadata_props(
+        height, width, threshold, ckpt["arch"], trained_on_names(ckpt), precision, roadtrace_version(),
         # extras (not required by the contract)
-        "roadtrace.contract_version": CONTRACT_VERSION,
-        "roadtrace.dynamic_batch": "true" if dynamic_batch else "false",
-        "roadtrace.epoch": str(ckpt.get("epoch")),
-    }
+        extras={"contract_version": CONTRACT_VERSION, "dynamic_batch": "true" if dynamic_batch else "false",
+                "epoch": str(ckpt.get("epoch"))},
+    )
     if isinstance(metrics.get("val_iou"), (int, float)):
-        props["roadtrace.val_iou"] = f"{metrics['val_iou']:.6f}"
+        props[contract.META_PREFIX + "val_iou"] = f"{metrics['val_iou']:.6f}"
     return props
 
 
@@ -85,11 +76,11 @@ def torch_to_onnx(module: torch.nn.Module, path: str | Path, height: int, width:
                   dynamic_batch: bool, opset: int) -> None:
     """Trace ``module`` (a ContractSegmenter) into ``path`` with the TorchScript exporter."""
     dummy = torch.zeros((1, height, width, 3), dtype=torch.uint8)
-    axes = {"image": {0: "N"}, "probability": {0: "N"}, "mask": {0: "N"}} if dynamic_batch else None
+    axes = {name: {0: "N"} for name in (contract.INPUT, *contract.OUTPUTS)} if dynamic_batch else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the exporter's deprecation and tracer warnings
         torch.onnx.export(
-            module.eval(), (dummy,), str(path), input_names=["image"], output_names=["probability", "mask"],
+            module.eval(), (dummy,), str(path), input_names=[contract.INPUT], output_names=list(contract.OUTPUTS),
             opset_version=opset, dynamic_axes=axes, do_constant_folding=True, dynamo=False,
         )
 

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from roadtrace.core.contract import INPUT
+
 QUANTIZED_OPS = ("Conv", "MatMul", "Gemm")
 
 
@@ -31,7 +33,7 @@ class FrameReader:
     def get_next(self):
         if self.i >= len(self.frames):
             return None
-        item = {"image": self.frames[self.i:self.i + 1]}
+        item = {INPUT: self.frames[self.i:self.i + 1]}
         self.i += 1
         return item
 

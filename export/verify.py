@@ -20,7 +20,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from roadtrace.predictor.imageops import resize_image
+from roadtrace.core.contract import INPUT, MASK, OUTPUTS, PROBABILITY, resize_image
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 
@@ -136,14 +136,14 @@ def check_contract(path: str | Path, height: int, width: int, dynamic_batch: boo
         if not ok:
             raise VerificationError(f"{what} {vi.name!r}: shape {dims}, contract says {list(shape)}")
 
-    if [i.name for i in inputs] != ["image"]:
-        raise VerificationError(f"inputs: {[i.name for i in inputs]}, contract says ['image']")
+    if [i.name for i in inputs] != [INPUT]:
+        raise VerificationError(f"inputs: {[i.name for i in inputs]}, contract says {[INPUT]}")
     check(inputs[0], "input", T.UINT8, (batch, height, width, 3))
     outs = {o.name: o for o in g.output}
-    if sorted(outs) != ["mask", "probability"]:
-        raise VerificationError(f"outputs: {sorted(outs)}, contract says ['mask', 'probability']")
-    check(outs["probability"], "output", T.FLOAT, (batch, height, width))
-    check(outs["mask"], "output", T.UINT8, (batch, height, width))
+    if sorted(outs) != sorted(OUTPUTS):
+        raise VerificationError(f"outputs: {sorted(outs)}, contract says {sorted(OUTPUTS)}")
+    check(outs[PROBABILITY], "output", T.FLOAT, (batch, height, width))
+    check(outs[MASK], "output", T.UINT8, (batch, height, width))
     props = {p.key: p.value for p in model.metadata_props}
     for k, v in (metadata or {}).items():
         if props.get(k) != v:
@@ -172,7 +172,7 @@ def run_onnx(sess, frames: np.ndarray, dynamic_batch: bool) -> tuple[np.ndarray,
     graph, two a call for a dynamic one (a real batch, and bounded memory at full size)."""
     step = 2 if dynamic_batch else 1
     try:
-        outs = [sess.run(["probability", "mask"], {"image": frames[i:i + step]})
+        outs = [sess.run(list(OUTPUTS), {INPUT: frames[i:i + step]})
                 for i in range(0, len(frames), step)]
     except Exception as e:
         raise VerificationError(f"onnxruntime fails to run the model: {str(e)[:400]}") from None

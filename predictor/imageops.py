@@ -1,17 +1,14 @@
-"""Resizing shared by training, prediction and export (numpy + OpenCV only, no torch)."""
+"""Resizing shared by training, prediction and export (numpy + OpenCV only, no torch).
+
+The image rule is the ONNX contract's (``roadtrace.core.contract.resize_image``), so a model
+is trained on frames resized exactly as the service and ``roadtrace predict`` resize them.
+"""
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-
-def resize_image(image: np.ndarray, height: int, width: int) -> np.ndarray:
-    """Resize an (H, W, 3) uint8 image to (height, width): area when shrinking, else bilinear."""
-    h, w = image.shape[:2]
-    if (h, w) == (height, width):
-        return image
-    interp = cv2.INTER_AREA if h >= height and w >= width else cv2.INTER_LINEAR
-    return cv2.resize(image, (width, height), interpolation=interp)
+from roadtrace.core.contract import resize_image  # noqa: F401  (the one resize rule)
 
 
 def resize_mask(mask: np.ndarray, height: int, width: int) -> np.ndarray:

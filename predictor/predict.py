@@ -24,10 +24,9 @@ from typing import Any, Iterable, Mapping, Protocol
 import cv2
 import numpy as np
 
-from roadtrace.core import atomic
+from roadtrace.core import atomic, contract
 from roadtrace.labeler.layouts import LayoutError, open_sequence
 
-from .imageops import resize_image
 
 
 class PredictError(ValueError):
@@ -89,34 +88,31 @@ class OnnxPredictor:
             self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         except Exception as e:
             raise PredictError(f"model {path}: onnxruntime cannot load it ({str(e)[:300]})") from None
-        meta = self.session.get_modelmeta().custom_metadata_map
-        inputs = {i.name: i for i in self.session.get_inputs()}
-        outputs = {o.name for o in self.session.get_outputs()}
-        if "image" not in inputs or "probability" not in outputs:
-            raise PredictError(
-                f"model {path}: not a roadtrace segmenter (needs input 'image' and output 'probability', "
-                f"has {sorted(inputs)} -> {sorted(outputs)})"
-            )
-        shape = inputs["image"].shape
-        try:
-            self.height = int(meta.get("roadtrace.input_height", shape[1]))
-            self.width = int(meta.get("roadtrace.input_width", shape[2]))
-            self.threshold = float(meta.get("roadtrace.threshold", 0.5))
-        except (TypeError, ValueError):
-            raise PredictError(f"model {path}: input size / threshold metadata unreadable ({meta})") from None
-        self.fixed_batch = shape[0] if isinstance(shape[0], int) else None
-        self.info = {"path": str(path.resolve()), "kind": "onnx", "arch": meta.get("roadtrace.arch"),
-                     "precision": meta.get("roadtrace.precision"),
+        inputs = {i.name: (i.type, i.shape) for i in self.session.get_inputs()}
+        outputs = {o.name: o.type for o in self.session.get_outputs()}
+        try:  # the service's checks: one strict reader of the contract
+            shape = contract.check_io(inputs, outputs)
+            meta = contract.read_metadata(self.session.get_modelmeta().custom_metadata_map, shape)
+        except contract.ContractError as e:
+            raise PredictError(f"model {path}: not a roadtrace segmenter ({e})") from None
+        self.height, self.width, self.threshold = meta.input_height, meta.input_width, meta.threshold
+        self.color_order = meta.color_order
+        self.fixed_batch = meta.batch if meta.batch > 0 else None
+        self.info = {"path": str(path.resolve()), "kind": "onnx", "arch": meta.arch,
+                     "precision": meta.precision,
                      "input_size": {"height": self.height, "width": self.width}}
 
     def probability(self, images: np.ndarray) -> np.ndarray:
+        if self.color_order == "BGR":
+            images = images[..., ::-1]
         images = np.ascontiguousarray(images, dtype=np.uint8)
+        run = [contract.PROBABILITY]
         if self.fixed_batch is not None and len(images) != self.fixed_batch:
             return np.concatenate([
-                self.session.run(["probability"], {"image": images[i:i + self.fixed_batch]})[0]
+                self.session.run(run, {contract.INPUT: images[i:i + self.fixed_batch]})[0]
                 for i in range(0, len(images), self.fixed_batch)
             ])
-        return self.session.run(["probability"], {"image": images})[0]
+        return self.session.run(run, {contract.INPUT: images})[0]
 
 
 def _is_onnx(path: Path) -> bool:
@@ -142,13 +138,11 @@ def predict_probabilities(predictor: Predictor, images: list[np.ndarray]) -> lis
     """Road probability of each image (any size, uint8 RGB) at that image's own size."""
     if not images:
         return []
-    batch = np.stack([resize_image(im, predictor.height, predictor.width) for im in images])
+    batch = np.stack([contract.resize_image(im, predictor.height, predictor.width) for im in images])
     probs = predictor.probability(batch)
     out = []
     for im, p in zip(images, probs):
-        h, w = im.shape[:2]
-        if p.shape != (h, w):
-            p = cv2.resize(p, (w, h), interpolation=cv2.INTER_LINEAR)
+        p = contract.resize_probability(p, im.shape[0], im.shape[1])
         out.append(np.clip(p, 0.0, 1.0).astype(np.float32))
     return out
 

@@ -15,6 +15,8 @@ from typing import Callable
 import grpc
 import numpy as np
 
+from roadtrace.core.contract import INPUT, MASK, PROBABILITY
+
 from . import protos
 from .codec import InputError, TooLarge
 from .config import ServiceConfig
@@ -23,7 +25,7 @@ from .rpc import Stats, abort_input, check_deadline
 
 SERVICE_NAME = "inference.GRPCInferenceService"
 VERSION = "1"
-_OUTPUT_TYPES = {"probability": "FP32", "mask": "UINT8"}
+_OUTPUT_TYPES = {PROBABILITY: "FP32", MASK: "UINT8"}
 
 
 class UnknownModel(InputError):
@@ -74,7 +76,7 @@ class KServeServicer:
     def _tensor_meta(self):
         TM = self.m.ModelMetadataResponse.TensorMetadata
         meta = self.model.meta
-        inputs = [TM(name="image", datatype="UINT8", shape=list(meta.input_shape))]
+        inputs = [TM(name=INPUT, datatype="UINT8", shape=list(meta.input_shape))]
         outputs = [TM(name=n, datatype=t, shape=list(meta.output_shapes[n])) for n, t in _OUTPUT_TYPES.items()]
         return inputs, outputs
 
@@ -97,10 +99,10 @@ class KServeServicer:
         cfg = m.ModelConfig(
             name=self.name, platform="onnxruntime_onnx", backend="onnxruntime", max_batch_size=0,
             default_model_filename=Path(meta.path).name,
-            input=[m.ModelInput(name="image", data_type=uint8, format=1, dims=list(meta.input_shape))],
+            input=[m.ModelInput(name=INPUT, data_type=uint8, format=1, dims=list(meta.input_shape))],
             output=[
-                m.ModelOutput(name="probability", data_type=fp32, dims=list(meta.output_shapes["probability"])),
-                m.ModelOutput(name="mask", data_type=uint8, dims=list(meta.output_shapes["mask"])),
+                m.ModelOutput(name=PROBABILITY, data_type=fp32, dims=list(meta.output_shapes[PROBABILITY])),
+                m.ModelOutput(name=MASK, data_type=uint8, dims=list(meta.output_shapes[MASK])),
             ],
         )
         return m.ModelConfigResponse(config=cfg)
@@ -113,7 +115,7 @@ class KServeServicer:
     # ------------------------------------------------------------------------ inference
     def _decode(self, req) -> np.ndarray:
         self._check_model(req.model_name, req.model_version, "model_name")
-        if len(req.inputs) != 1 or req.inputs[0].name != "image":
+        if len(req.inputs) != 1 or req.inputs[0].name != INPUT:
             names = [i.name for i in req.inputs]
             raise InputError("inputs", f"expected exactly one input 'image', got {names}")
         t = req.inputs[0]
@@ -154,7 +156,7 @@ class KServeServicer:
         check_deadline(context, "running the model")
         probs, masks, _ = self.model.segment(list(batch))
         self.stats.add("infers")
-        tensors = {"probability": np.stack(probs).astype("<f4"), "mask": np.stack(masks).astype(np.uint8)}
+        tensors = {PROBABILITY: np.stack(probs).astype("<f4"), MASK: np.stack(masks).astype(np.uint8)}
         OT = self.m.ModelInferResponse.InferOutputTensor
         resp = self.m.ModelInferResponse(model_name=self.name, model_version=VERSION, id=req.id)
         for name in wanted:

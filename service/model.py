@@ -7,21 +7,16 @@ Reads the file written under the ONNX contract (docs/CONTRACTS.md): input ``imag
 from __future__ import annotations
 
 import hashlib
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-INPUT = "image"
-OUTPUTS = ("probability", "mask")
-_PREFIX = "roadtrace."
+from roadtrace.core import contract
+from roadtrace.core.contract import INPUT, OUTPUTS, ContractError
 
-
-class ModelError(ValueError):
-    """The model file breaks the ONNX contract or cannot be loaded; names what is wrong."""
+ModelError = ContractError  # the model file breaks the ONNX contract or cannot be loaded; .field names what
 
 
 @dataclass(frozen=True)
@@ -52,39 +47,6 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _dims(shape) -> tuple[int, ...]:
-    return tuple(d if isinstance(d, int) and d > 0 else -1 for d in shape)
-
-
-def _meta_int(props: dict, key: str, graph_dim: int) -> int:
-    raw = props.get(_PREFIX + key)
-    if raw is None:
-        if graph_dim > 0:
-            return graph_dim
-        raise ModelError(f"metadata {_PREFIX}{key}: missing, and the graph's dimension is symbolic")
-    try:
-        v = int(raw)
-    except ValueError:
-        raise ModelError(f"metadata {_PREFIX}{key}: expected an integer, got {raw!r}") from None
-    if v <= 0:
-        raise ModelError(f"metadata {_PREFIX}{key}: must be > 0, got {v}")
-    if graph_dim > 0 and graph_dim != v:
-        raise ModelError(f"metadata {_PREFIX}{key}: {v} differs from the graph's input dimension {graph_dim}")
-    return v
-
-
-def _trained_on(raw: str | None) -> tuple[str, ...]:
-    if not raw:
-        return ()
-    try:
-        v = json.loads(raw)
-    except ValueError:
-        return (raw,)
-    if isinstance(v, list):
-        return tuple(str(x) for x in v)
-    return (str(v),)
-
-
 class Segmenter:
     """An onnxruntime session for a contract model plus the pre/post-processing around it."""
 
@@ -109,53 +71,25 @@ class Segmenter:
         self.meta = self._read_meta(path)
 
     def _read_meta(self, path: Path) -> ModelMeta:
-        inputs = {i.name: i for i in self.session.get_inputs()}
-        outputs = {o.name: o for o in self.session.get_outputs()}
-        if INPUT not in inputs:
-            raise ModelError(f"model input {INPUT!r}: missing (inputs: {', '.join(inputs)})")
-        inp = inputs[INPUT]
-        if inp.type != "tensor(uint8)":
-            raise ModelError(f"model input {INPUT!r}: must be uint8, got {inp.type}")
-        shape = _dims(inp.shape)
-        if len(shape) != 4 or shape[3] not in (3, -1):
-            raise ModelError(f"model input {INPUT!r}: must be [N, H, W, 3] (NHWC), got {inp.shape}")
-        for name in OUTPUTS:
-            if name not in outputs:
-                raise ModelError(f"model output {name!r}: missing (outputs: {', '.join(outputs)})")
-        if outputs["probability"].type != "tensor(float)":
-            raise ModelError(f"model output 'probability': must be float32, got {outputs['probability'].type}")
-        if outputs["mask"].type != "tensor(uint8)":
-            raise ModelError(f"model output 'mask': must be uint8, got {outputs['mask'].type}")
-        props = dict(self.session.get_modelmeta().custom_metadata_map)
-        h = _meta_int(props, "input_height", shape[1])
-        w = _meta_int(props, "input_width", shape[2])
-        raw_thr = props.get(_PREFIX + "threshold", "0.5")
-        try:
-            thr = float(raw_thr)
-        except ValueError:
-            raise ModelError(f"metadata {_PREFIX}threshold: expected a number, got {raw_thr!r}") from None
-        if not 0.0 <= thr <= 1.0:
-            raise ModelError(f"metadata {_PREFIX}threshold: must lie in [0, 1], got {thr}")
-        color = props.get(_PREFIX + "color_order", "RGB").upper()
-        if color not in ("RGB", "BGR"):
-            raise ModelError(f"metadata {_PREFIX}color_order: must be RGB or BGR, got {color!r}")
-        layout = props.get(_PREFIX + "layout", "NHWC").upper()
-        if layout != "NHWC":
-            raise ModelError(f"metadata {_PREFIX}layout: only NHWC is served, got {layout!r}")
+        inputs = {i.name: (i.type, i.shape) for i in self.session.get_inputs()}
+        outputs = {o.name: o.type for o in self.session.get_outputs()}
+        shape = contract.check_io(inputs, outputs)
+        c = contract.read_metadata(self.session.get_modelmeta().custom_metadata_map, shape)
+        h, w = c.input_height, c.input_width
         return ModelMeta(
             path=str(path),
             name=path.stem,
             sha256=_sha256(path),
             input_height=h,
             input_width=w,
-            threshold=thr,
-            color_order=color,
-            layout=layout,
-            arch=props.get(_PREFIX + "arch", ""),
-            precision=props.get(_PREFIX + "precision", ""),
-            version=props.get(_PREFIX + "version", ""),
-            trained_on=_trained_on(props.get(_PREFIX + "trained_on")),
-            metadata=props,
+            threshold=c.threshold,
+            color_order=c.color_order,
+            layout=c.layout,
+            arch=c.arch,
+            precision=c.precision,
+            version=c.version,
+            trained_on=c.trained_on,
+            metadata=c.props,
             providers=tuple(self.session.get_providers()),
             input_shape=(shape[0], h, w, 3),
             output_shapes={name: (shape[0], h, w) for name in OUTPUTS},
@@ -191,18 +125,12 @@ class Segmenter:
     def segment(self, images: list[np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray], float]:
         """RGB images of any size -> their probabilities and bool masks at their own sizes.
 
-        An image of another size than the model's is resized in (area when shrinking,
-        bilinear when growing); its probability is resized back bilinearly and thresholded at
-        ``roadtrace.threshold``.  Returns (probabilities, masks, milliseconds in the model).
+        An image of another size than the model's is resized in and its probability back by
+        the contract's one rule (``core.contract``: area when shrinking in both dimensions,
+        else bilinear; bilinear back), then thresholded at ``roadtrace.threshold``.  Returns (probabilities, masks, milliseconds in the model).
         """
         h, w = self.size
-        ins = []
-        for img in images:
-            if img.shape[:2] == (h, w):
-                ins.append(img)
-            else:
-                shrink = img.shape[0] * img.shape[1] > h * w
-                ins.append(cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR))
+        ins = [contract.resize_image(img, h, w) for img in images]
         batch = ins[0][None] if len(ins) == 1 else np.stack(ins)
         t0 = time.perf_counter()
         prob, mask = self.run(batch)
@@ -213,7 +141,7 @@ class Segmenter:
                 probs.append(prob[i])
                 masks.append(mask[i] != 0)
             else:
-                p = cv2.resize(prob[i], (img.shape[1], img.shape[0]), interpolation=cv2.INTER_LINEAR)
+                p = contract.resize_probability(prob[i], img.shape[0], img.shape[1])
                 probs.append(p)
                 masks.append(p > self.meta.threshold)
         return probs, masks, ms

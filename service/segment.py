@@ -7,6 +7,8 @@ from typing import Callable
 import grpc
 import numpy as np
 
+from roadtrace.core import contract
+
 from . import codec, protos
 from .codec import InputError
 from .config import ServiceConfig
@@ -72,11 +74,11 @@ class SegmentServicer(pb_grpc.RoadSegmentationServicer):
     def GetModelInfo(self, request, context):
         m = self.model.meta
         return pb.ModelInfo(
-            name=m.name, sha256=m.sha256, input_name="image",
+            name=m.name, sha256=m.sha256, input_name=contract.INPUT,
             input_height=m.input_height, input_width=m.input_width, threshold=m.threshold,
             color_order=m.color_order, layout=m.layout, arch=m.arch, precision=m.precision,
             version=m.version, trained_on=list(m.trained_on), metadata=m.metadata,
-            providers=list(m.providers), output_names=["probability", "mask"],
+            providers=list(m.providers), output_names=list(contract.OUTPUTS),
         )
 
 

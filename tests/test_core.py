@@ -126,3 +126,54 @@ def test_one_mask_reader(tmp_path):
     assert np.array_equal(atomic.read_mask(tmp_path / "m.png"), want)
     with pytest.raises(FileNotFoundError, match="missing file"):
         atomic.read_mask(tmp_path / "none.png")
+
+
+# --------------------------------------------------------------------------- the ONNX contract
+def test_one_resize_rule_for_service_and_prediction(tmp_path):
+    """A (100, 50) image for a (60, 80) model: more pixels than the model (the service used
+    to shrink it with area) but narrower (offline prediction grew it bilinearly).  Now both
+    resize by core.contract and give the same probability."""
+    pytest.importorskip("onnxruntime")
+    import cv2
+
+    from roadtrace.core import contract
+    from roadtrace.export.contract import reference_model
+    from roadtrace.predictor.predict import OnnxPredictor, predict_probabilities
+    from roadtrace.service.model import Segmenter
+
+    img = np.random.default_rng(0).integers(0, 256, (100, 50, 3), dtype=np.uint8)
+    small = contract.resize_image(img, 60, 80)
+    assert np.array_equal(small, cv2.resize(img, (80, 60), interpolation=cv2.INTER_LINEAR))
+    assert not np.array_equal(small, cv2.resize(img, (80, 60), interpolation=cv2.INTER_AREA))
+    assert contract.resize_image(img, 100, 50) is img  # the model's size: untouched
+    path = reference_model(tmp_path / "ref.onnx", 60, 80)
+    served, masks, _ = Segmenter(path).segment([img])
+    offline = predict_probabilities(OnnxPredictor(path), [img])
+    assert served[0].shape == offline[0].shape == (100, 50)
+    np.testing.assert_allclose(served[0], offline[0], atol=1e-6)
+
+
+def test_one_strict_metadata_reader(tmp_path):
+    pytest.importorskip("onnxruntime")
+    from roadtrace.core import contract
+    from roadtrace.export.contract import reference_model
+    from roadtrace.predictor.predict import OnnxPredictor, PredictError
+    from roadtrace.service.model import ModelError, Segmenter
+
+    props = contract.metadata_props(60, 80, 0.4, "deeplab", ["s1"], "fp32", "1.0")
+    meta = contract.read_metadata(props, (-1, 60, 80, 3))
+    assert (meta.input_height, meta.input_width, meta.threshold, meta.trained_on) == (60, 80, 0.4, ("s1",))
+    for key, value, match in ((contract.INPUT_HEIGHT, "61", "differs from the graph"),
+                              (contract.THRESHOLD, "1.5", "must lie in"),
+                              (contract.COLOR_ORDER, "YUV", "RGB or BGR"),
+                              (contract.LAYOUT, "NCHW", "only NHWC")):
+        with pytest.raises(contract.ContractError, match=match) as ei:
+            contract.read_metadata(dict(props, **{key: value}), (-1, 60, 80, 3))
+        assert ei.value.field == f"metadata {key}"
+        bad = reference_model(tmp_path / f"{key}.onnx", 60, 80, props={key: value})
+        with pytest.raises(ModelError, match=match):  # the service and offline prediction
+            Segmenter(bad)  # reject the same files for the same reason
+        with pytest.raises(PredictError, match=match):
+            OnnxPredictor(bad)
+    with pytest.raises(contract.ContractError, match="model output 'mask': missing"):
+        contract.check_io({"image": ("tensor(uint8)", ["N", 60, 80, 3])}, {"probability": "tensor(float)"})
