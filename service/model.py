@@ -8,35 +8,31 @@ from __future__ import annotations
 
 import hashlib
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 
 from roadtrace.core import contract
-from roadtrace.core.contract import INPUT, OUTPUTS, ContractError
+from roadtrace.core.contract import INPUT, OUTPUTS, ContractError, ContractMeta
 
 ModelError = ContractError  # the model file breaks the ONNX contract or cannot be loaded; .field names what
 
 
 @dataclass(frozen=True)
-class ModelMeta:
-    path: str
-    name: str
-    sha256: str
-    input_height: int
-    input_width: int
-    threshold: float
-    color_order: str
-    layout: str
-    arch: str
-    precision: str
-    version: str
-    trained_on: tuple[str, ...]
-    metadata: dict = field(repr=False)
+class ModelMeta(ContractMeta):
+    """The contract's metadata (``core.contract.ContractMeta``) plus the file and session."""
+
+    path: str = ""
+    name: str = ""
+    sha256: str = ""
     providers: tuple[str, ...] = ()
     input_shape: tuple[int, ...] = ()  # graph dims, -1 where symbolic
     output_shapes: dict = field(default_factory=dict)
+
+    @property
+    def metadata(self) -> dict:
+        return self.props
 
 
 def _sha256(path: Path) -> str:
@@ -77,19 +73,10 @@ class Segmenter:
         c = contract.read_metadata(self.session.get_modelmeta().custom_metadata_map, shape)
         h, w = c.input_height, c.input_width
         return ModelMeta(
+            **{f.name: getattr(c, f.name) for f in fields(ContractMeta)},
             path=str(path),
             name=path.stem,
             sha256=_sha256(path),
-            input_height=h,
-            input_width=w,
-            threshold=c.threshold,
-            color_order=c.color_order,
-            layout=c.layout,
-            arch=c.arch,
-            precision=c.precision,
-            version=c.version,
-            trained_on=c.trained_on,
-            metadata=c.props,
             providers=tuple(self.session.get_providers()),
             input_shape=(shape[0], h, w, 3),
             output_shapes={name: (shape[0], h, w) for name in OUTPUTS},
