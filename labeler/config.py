@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 
+from roadtrace.core.device import check_device
 from roadtrace.core.errors import ConfigError  # noqa: F401  (defined once, in core; .field names the key)
 
 
@@ -119,13 +120,21 @@ _NON_NEGATIVE = {
     "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",
     "crop_start", "camera_ridge",
 }
+# The choices of the string settings, listed once: the modules that act on them import them.
+OCCLUSION_POLICIES = ("stop", "discard")  # trajectory
+CRF_MODES = ("full", "fast")  # crf
+PROTOTYPE_SCORINGS = ("prototype", "kmeans", "knn")  # camera.prototype
+CAMERA_SCORINGS = ("discriminant",) + PROTOTYPE_SCORINGS  # camera.label
+NEGATIVE_SOURCES = ("lidar+top", "lidar", "top")  # camera.discriminant
+FEATURE_NORMALIZATIONS = ("tf", "imagenet")  # camera.efficientnet
+FUSION_MODES = ("mean", "confidence")  # fusion
 _CHOICES = {
-    "occlusion_policy": ("stop", "discard"),
-    "crf_mode": ("full", "fast"),
-    "camera_scoring": ("discriminant", "prototype", "kmeans", "knn"),
-    "camera_negatives": ("lidar+top", "lidar", "top"),
-    "features_normalization": ("tf", "imagenet"),
-    "fusion_mode": ("mean", "confidence"),
+    "occlusion_policy": OCCLUSION_POLICIES,
+    "crf_mode": CRF_MODES,
+    "camera_scoring": CAMERA_SCORINGS,
+    "camera_negatives": NEGATIVE_SOURCES,
+    "features_normalization": FEATURE_NORMALIZATIONS,
+    "fusion_mode": FUSION_MODES,
 }
 FEATURE_STRIDES = (2, 4, 8, 16, 32)
 
@@ -144,6 +153,7 @@ def _validate(cfg: LabelerConfig) -> None:
         if f.name in _UNIT_INTERVAL and not 0 <= v <= 1:
             raise ConfigError(f"{f.name}: must be in [0, 1], got {v}")
     _validate_camera(cfg)
+    check_device(cfg.features_device, "features_device")
     if cfg.occlusion_range_margin is not None and cfg.occlusion_range_margin < 0:
         raise ConfigError(f"occlusion_range_margin: must be >= 0 or null, got {cfg.occlusion_range_margin}")
     if not 0 < cfg.crf_scale <= 1:

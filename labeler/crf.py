@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-CRF_MODES = ("full", "fast")
+from .config import CRF_MODES
 FAST_SCALE = 0.4
 
 

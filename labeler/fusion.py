@@ -25,7 +25,7 @@ from typing import Sequence
 
 import numpy as np
 
-FUSION_MODES = ("mean", "confidence")
+from .config import FUSION_MODES
 CONFIDENCE_CAMERA_WEIGHT = 0.5
 
 

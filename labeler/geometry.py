@@ -19,12 +19,15 @@ def project_points(
     behind the camera) and ``depth`` (N,) in the camera frame.  Points with depth <= 0 are
     never projected (their uv is NaN).
     """
-    cam = transform_points(extrinsics, points_lidar)
-    depth = cam[:, 2]
-    uv = np.full((len(cam), 2), np.nan)
-    front = depth > 0
-    p = cam[front] @ K.T
-    uv[front] = p[:, :2] / p[:, 2:3]
+    pts = np.asarray(points_lidar, dtype=np.float64).reshape(-1, 3)
+    E = np.asarray(extrinsics, dtype=np.float64)
+    P = np.asarray(K, dtype=np.float64) @ E[:3, :]
+    h = pts @ P[:, :3].T  # one 3x4 product (K [R | t]) a point
+    h += P[:, 3]
+    depth = pts @ E[2, :3] + E[2, 3]
+    w = h[:, 2].copy()
+    w[~(depth > 0)] = np.nan  # behind the camera (or on its plane): never projected
+    uv = h[:, :2] / w[:, None]
     return uv, depth
 
 

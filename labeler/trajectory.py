@@ -17,12 +17,13 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .config import LabelerConfig
+from .config import OCCLUSION_POLICIES, LabelerConfig
 from .frame import Frame, FrameError
 from .geometry import (
     apply_planar,
     enu_to_gnss_vehicle,
     latlon_to_utm,
+    project_points,
     transform_points,
 )
 
@@ -32,7 +33,6 @@ __all__ = [
     "finite_mask",
     "future_poses_lidar",
     "fov_mask",
-    "project",
     "ring_bounds",
     "nearest_pose",
     "ring_centres",
@@ -130,20 +130,6 @@ def fov_mask(points: np.ndarray, lidar_fov: float) -> np.ndarray:
     coordinates give False."""
     p = np.asarray(points, dtype=np.float64)
     return np.abs(np.arctan2(p[:, 1], p[:, 0])) < np.deg2rad(lidar_fov) / 2.0
-
-
-def project(points: np.ndarray, K: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:
-    """Pixels (N, 2) of lidar points, NaN behind the camera (depth <= 0): the same as
-    :func:`labeler.geometry.project_points` with one 3x4 product (K [R | t]) per point."""
-    P = np.asarray(K, dtype=np.float64) @ np.asarray(extrinsics, dtype=np.float64)[:3, :]
-    pts = np.asarray(points, dtype=np.float64)
-    h = pts @ P[:, :3].T
-    h += P[:, 3]
-    depth = h[:, 2].copy()
-    behind = ~(depth > 0)
-    depth[behind] = np.nan
-    uv = h[:, :2] / depth[:, None]
-    return uv
 
 
 def ring_bounds(ring_sorted: np.ndarray, n_rings: int) -> np.ndarray:
@@ -362,7 +348,7 @@ def apply_occlusion_policy(occluded: np.ndarray, policy: str) -> np.ndarray:
         if len(first):
             keep[first[0]:] = False
         return keep
-    raise ValueError(f"occlusion_policy: must be 'stop' or 'discard', got {policy!r}")
+    raise ValueError(f"occlusion_policy: must be one of {OCCLUSION_POLICIES}, got {policy!r}")
 
 
 # --------------------------------------------------------------------------------------
@@ -511,7 +497,7 @@ def fit_trajectory(
     ring_w = scan.ring[sel].astype(np.int64)
     bounds = ring_bounds(ring_w, n_rings)
 
-    uv_w = project(pts, calib.K, calib.extrinsics)
+    uv_w, _ = project_points(pts, calib.K, calib.extrinsics)
     uv = np.full((n, 2), np.nan)
     uv[sel] = uv_w
     sw.lap("2 fov+project")

@@ -9,20 +9,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import re
 from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
+from roadtrace.core.device import check_device as _check_device
 from roadtrace.core.errors import ConfigError
 from roadtrace.labeler.config import plain_dict
 
-_DEVICE = re.compile(r"^(auto|cpu|cuda(:\d+)?|mps)$")
-
-
 def check_device(name: str, value: str) -> str:
-    if not isinstance(value, str) or not _DEVICE.match(value):
-        raise ConfigError(f"{name}: expected auto, cpu, cuda, cuda:N or mps, got {value!r}")
-    return value
+    return _check_device(value, name)
 
 
 @dataclass(frozen=True)
@@ -50,7 +45,7 @@ class TrainConfig:
     augment: bool = True
     threshold: float = 0.5  # probability above which a pixel is road
     # --- running ----------------------------------------------------------------------------
-    device: str = "auto"  # auto | cpu | cuda | cuda:N | mps
+    device: str = "auto"  # auto | cpu | cuda | cuda:N (core.device)
     workers: int = 2  # data-loader processes (0: load in the main process)
     seed: int = 0
     resume: bool = False  # continue from RUN_DIR/last.pt

@@ -25,6 +25,7 @@ from torch.utils.data import DataLoader
 
 from roadtrace.core.errors import ConfigError
 from roadtrace.core import atomic
+from roadtrace.core import device as core_device
 from roadtrace.core.metrics import Confusion, confusion
 
 from .augment import Augmenter
@@ -35,16 +36,8 @@ from .models import RoadSegmenter, build_segmenter, load_weights_file
 
 
 def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(name)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"device: {name} requested but CUDA is not available")
-    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
-        raise ConfigError(f"device: {name} requested but only {torch.cuda.device_count()} CUDA devices exist")
-    if dev.type == "mps" and not torch.backends.mps.is_available():
-        raise ConfigError("device: mps requested but not available")
-    return dev
+    """``device`` (auto | cpu | cuda | cuda:N) as a torch device (``core.device``)."""
+    return torch.device(core_device.resolve_device(name, core_device.cuda_count(torch), "device"))
 
 
 def dice_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1.0) -> torch.Tensor:

@@ -177,3 +177,48 @@ def test_one_strict_metadata_reader(tmp_path):
             OnnxPredictor(bad)
     with pytest.raises(contract.ContractError, match="model output 'mask': missing"):
         contract.check_io({"image": ("tensor(uint8)", ["N", 60, 80, 3])}, {"probability": "tensor(float)"})
+
+
+# --------------------------------------------------------------------------- device
+@pytest.mark.parametrize("value, count, want", [
+    ("auto", 0, "cpu"), ("auto", 2, "cuda"), (None, 0, "cpu"), ("cpu", 2, "cpu"),
+    ("cuda", 1, "cuda"), ("cuda:1", 2, "cuda:1"),
+])
+def test_resolve_device(value, count, want):
+    from roadtrace.core.device import resolve_device
+
+    assert resolve_device(value, count) == want
+
+
+@pytest.mark.parametrize("value, count, match", [
+    ("mps", 0, "expected auto, cpu, cuda or cuda:N, got 'mps'"),  # one rule: no mps anywhere
+    ("gpu0", 0, "expected auto"), ("cuda", 0, "CUDA is not available"),
+    ("cuda:2", 2, "only 2 CUDA device"),
+])
+def test_resolve_device_refuses_by_field(value, count, match):
+    from roadtrace.core.device import resolve_device
+
+    with pytest.raises(ConfigError, match=match) as ei:
+        resolve_device(value, count, field="features_device")
+    assert ei.value.field == "features_device"
+
+
+def test_every_stage_checks_the_device_the_same_way():
+    from roadtrace.labeler.config import LabelerConfig
+    from roadtrace.predictor.config import TrainConfig
+
+    with pytest.raises(ConfigError, match="features_device: expected auto"):
+        LabelerConfig(features_device="mps")
+    with pytest.raises(ConfigError, match="device: expected auto"):
+        TrainConfig(data=("x",), device="mps")
+
+
+def test_config_choices_are_the_modules_tuples():
+    from roadtrace.labeler import config, crf, fusion
+    from roadtrace.labeler.camera import discriminant, label, prototype
+
+    assert config._CHOICES["crf_mode"] is crf.CRF_MODES
+    assert config._CHOICES["fusion_mode"] is fusion.FUSION_MODES
+    assert config._CHOICES["camera_scoring"] is label.CAMERA_SCORINGS
+    assert config._CHOICES["camera_negatives"] is discriminant.NEGATIVE_SOURCES
+    assert set(prototype.SCORINGS) < set(label.CAMERA_SCORINGS)

@@ -15,7 +15,6 @@ from roadtrace.labeler.trajectory import (
     future_poses_lidar,
     occluded_rings,
     polygon_mask,
-    project,
     ring_centres,
     trajectory_polygon,
     wheel_points,
@@ -76,11 +75,14 @@ def test_fov_mask_cuts_at_half_angle():
     assert fov_mask(pts, 360.0)[:6].all()
 
 
-def test_project_matches_geometry_and_hides_points_behind():
+def test_project_points_by_hand_and_hides_points_behind():
     cal = scans.calibration()
     pts = np.random.default_rng(0).uniform([-20, -20, -5], [80, 20, 5], (500, 3))
-    ref, depth = project_points(pts, cal.K, cal.extrinsics)
-    got = project(pts, cal.K, cal.extrinsics)
+    cam = pts @ cal.extrinsics[:3, :3].T + cal.extrinsics[:3, 3]  # lidar -> camera, then K
+    ref = (cam @ cal.K.T)[:, :2] / cam[:, 2:3]
+    ref[cam[:, 2] <= 0] = np.nan
+    got, depth = project_points(pts, cal.K, cal.extrinsics)
+    np.testing.assert_allclose(depth, cam[:, 2], rtol=1e-12, atol=1e-9)
     np.testing.assert_array_equal(np.isnan(got), np.isnan(ref))
     assert np.isnan(got[depth <= 0]).all() and (depth <= 0).any()
     np.testing.assert_allclose(got[depth > 0], ref[depth > 0], rtol=1e-9, atol=1e-6)

@@ -27,9 +27,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..config import NEGATIVE_SOURCES  # listed once, in config
 from .prototype import CameraLabelError
 
-NEGATIVE_SOURCES = ("lidar+top", "lidar", "top")
 SCORE_SLOPE = 4.0  # l_cam = sigmoid(SCORE_SLOPE * s)
 
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..config import FEATURE_NORMALIZATIONS
 from .registry import (
     Backbone,
     BackboneError,
@@ -42,10 +43,10 @@ STAGE_STRIDES = {"stem": 2, "stage1": 2, "stage2": 4, "stage3": 8, "stage4": 16,
 STAGE_CHANNELS = {"stem": 32, "stage1": 16, "stage2": 24, "stage3": 40, "stage4": 80,
                   "stage5": 112, "stage6": 192, "stage7": 320, "head": 1280}
 DEFAULT_LAYERS = ("stage3", "stage4", "stage5")
-NORMALIZATIONS = {
-    "tf": ((127.0 / 255,) * 3, (128.0 / 255,) * 3),  # (x - 127) / 128 on 0..255 values
-    "imagenet": (IMAGENET_MEAN, IMAGENET_STD),
-}
+NORMALIZATIONS = dict(zip(FEATURE_NORMALIZATIONS, (  # the names listed once, in config
+    ((127.0 / 255,) * 3, (128.0 / 255,) * 3),  # tf: (x - 127) / 128 on 0..255 values
+    (IMAGENET_MEAN, IMAGENET_STD),  # imagenet
+)))
 DEFAULT_STRIDE = 8
 INPUT_MULTIPLE = 32
 

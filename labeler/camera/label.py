@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..config import CAMERA_SCORINGS  # listed once, in config
 from .discriminant import (
     discriminant_label,
     fit_discriminant,
@@ -46,7 +47,6 @@ from .prototype import (
     trajectory_patches,
 )
 
-CAMERA_SCORINGS = ("discriminant",) + SCORINGS
 
 
 def cosine_similarity(features: np.ndarray, reference: np.ndarray, eps: float = 1e-12) -> np.ndarray:

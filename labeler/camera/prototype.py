@@ -27,8 +27,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..config import PROTOTYPE_SCORINGS as SCORINGS  # listed once, in config
+
 PAPER_GRID = (28, 87)  # DINOv2 patch grid of the paper's 1224x400 input (14-px patches)
-SCORINGS = ("prototype", "kmeans", "knn")
 MIN_FEATS_RULES = ("fraction", "count")
 
 

@@ -23,11 +23,13 @@ from typing import Callable
 
 import numpy as np
 
+from roadtrace.core.errors import ConfigError
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
-class BackboneError(ValueError):
+class BackboneError(ConfigError):
     """A backbone cannot be created or fed: unknown name, bad checkpoint, bad input."""
 
 
@@ -82,28 +84,12 @@ def create_backbone(
 
 
 def resolve_device(device: str | None) -> "torch.device":  # noqa: F821
-    """``auto`` -> cuda if available else cpu; validate explicit names (field features_device)."""
+    """``auto`` -> cuda if available else cpu; explicit names checked (``core.device``)."""
     import torch
 
-    dev = "auto" if device is None else str(device)
-    if dev == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        d = torch.device(dev)
-    except (RuntimeError, ValueError):
-        raise BackboneError(
-            f"features_device: expected auto, cpu, cuda or cuda:N, got {device!r}"
-        ) from None
-    if d.type not in ("cpu", "cuda"):
-        raise BackboneError(f"features_device: expected auto, cpu, cuda or cuda:N, got {device!r}")
-    if d.type == "cuda":
-        if not torch.cuda.is_available():
-            raise BackboneError(f"features_device: {device!r} requested but CUDA is not available")
-        if d.index is not None and d.index >= torch.cuda.device_count():
-            raise BackboneError(
-                f"features_device: {device!r} but only {torch.cuda.device_count()} CUDA device(s)"
-            )
-    return d
+    from roadtrace.core.device import cuda_count, resolve_device as resolve
+
+    return torch.device(resolve(device, cuda_count(torch), "features_device", BackboneError))
 
 
 def check_images(images) -> np.ndarray:
