@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import objects as ob
+from .columns import SI
 
 WOOD = (0.16, 0.11, 0.075)
 METAL = (0.32, 0.33, 0.35)
@@ -73,8 +74,6 @@ def house(world, pos, yaw, length, depth, wall_h, rise, color, roof_color) -> li
 def _offroad(world, s, side, extra):
     """d of a point ``extra`` metres beyond the far-zone start (yard / field) on ``side``."""
     sp = world.side_params(s, side)
-    from .world import SI
-
     far0 = world.layout(sp)[4][0]
     e = sp[SI["edge"], 0] + far0 + extra
     return e if side == 0 else -e
@@ -82,8 +81,6 @@ def _offroad(world, s, side, extra):
 
 def populate(world, streams) -> list[ob.Prim]:
     """Every static object of the world; each kind draws from its own stream, in order along s."""
-    from .world import SI
-
     L = world.length
     sub = world.cfg.scene == "suburb"
     out: list[ob.Prim] = []

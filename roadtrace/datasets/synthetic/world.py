@@ -15,7 +15,9 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from . import objects as ob
+from .columns import _MID, _MID_LERP, _SIDE, _SIDE_LERP, MI, SI  # noqa: F401  (poses imports MI from here)
 from .noise import Smooth1D, Streams, ValueNoise2D, smooth_quantile, smoothstep
+from .props import populate  # props needs only the columns, not this module: no cycle
 
 # Surface classes.  Terrain classes come from the heightfield; the others from objects.
 SKY, ROAD, BANK, DITCH, FIELD, SIDEWALK, DRIVEWAY, YARD, FOREST = range(9)
@@ -87,15 +89,7 @@ class SceneConfig:
         return replace(cls(scene=scene, **base[scene]), **overrides)
 
 
-# Per-side cross-section columns and per-s centre columns of the parameter tables.
-# The first _SIDE_LERP / _MID_LERP columns shape the surface and are interpolated linearly in
-# s; the others vary slowly and are looked up at the nearest 0.1 m row.
-_SIDE = ("edge", "hb", "rb", "tb", "fb", "drv", "hc", "wsw", "order", "D", "wd", "zfar",
-         "etree", "htree", "q", "dirt", "swcol")
-_MID = ("zc", "cf", "m", "bare", "rd", "t1", "t2", "t3", "t4", "loose", "ridge", "grit")
-_SIDE_LERP, _MID_LERP = 6, 1
-SI = {k: i for i, k in enumerate(_SIDE)}
-MI = {k: i for i, k in enumerate(_MID)}
+# The parameter tables' columns (SI, MI, ...) live in .columns, shared with props.
 
 # Linear-RGB albedos.
 SNOW = np.array([0.86, 0.88, 0.92], np.float32)
@@ -624,6 +618,4 @@ class World:
 
     # ------------------------------------------------------------------ static objects
     def _populate(self, streams):
-        from .props import populate
-
         self.objects.extend(populate(self, streams))
