@@ -316,3 +316,33 @@ def test_image_and_gt_skip_the_scan(tmp_path):
         seq[1]
     with pytest.raises(IndexError):
         seq.image_and_gt(2)
+
+
+def test_opencv_calib_yaml_is_read_by_opencv(tmp_path):
+    """OpenCV's own FileStorage output (what cv2 writes) reads back exactly; a broken
+    OpenCV file and a wrong-sized matrix are LayoutErrors naming the file and the key."""
+    from roadtrace.labeler.layouts.winter import read_calib_yaml
+
+    K = np.array([[100.0, 0, 80], [0, 100.0, 60], [0, 0, 1]])
+    ext = np.eye(4)[[1, 2, 0, 3]]
+    g2l = np.eye(4)
+    g2l[0, 3] = 0.4
+    p = tmp_path / "calib.yaml"
+    fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_WRITE)
+    for name, m in (("camera_matrix", K), ("dist_coeffs", np.array([[0.1, 0.01, 0, 0, 0.001]])),
+                    ("extrinsics", ext), ("gnss2lidar", g2l)):
+        fs.write(name, m)
+    fs.write("image_width", 160)
+    fs.release()
+    assert p.read_text().startswith("%YAML")
+    cal = read_calib_yaml(p)
+    np.testing.assert_array_equal(cal.K, K)
+    np.testing.assert_array_equal(cal.extrinsics, ext)
+    np.testing.assert_allclose(cal.dist, [0.1, 0.01, 0, 0, 0.001])
+    text = p.read_text()
+    p.write_text(text.replace("camera_matrix: !!opencv-matrix\n   rows: 3", "camera_matrix: !!opencv-matrix\n   rows: 2"))
+    with pytest.raises(LayoutError, match="calib.yaml: camera_matrix: its data does not hold rows"):
+        read_calib_yaml(p)
+    p.write_text("%YAML:1.0\n---\ncamera_matrix: [1, 2\n")
+    with pytest.raises(LayoutError, match="calib.yaml: not valid OpenCV YAML"):
+        read_calib_yaml(p)

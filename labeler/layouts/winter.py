@@ -20,7 +20,6 @@ are cropped at load, images already of the cropped height (as published) are tak
 from __future__ import annotations
 
 import io
-import re
 from pathlib import Path
 from typing import Mapping
 
@@ -34,20 +33,51 @@ from .native import LayoutError, read_poses_csv
 _MATRICES = {"camera_matrix": (3, 3), "dist_coeffs": None, "extrinsics": (4, 4), "gnss2lidar": (4, 4)}
 
 
-def _yaml_load(text: str, where: str):
-    """Load calib.yaml, plain YAML or OpenCV FileStorage style (%YAML:1.0, !!opencv-matrix)."""
+def _opencv_load(path: Path, where: str) -> dict:
+    """An OpenCV FileStorage file (``%YAML:1.0``, ``!!opencv-matrix``) read by OpenCV itself:
+    the four matrices as {rows, cols, data} (the other keys are ignored)."""
+    import cv2
+
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as e:  # a parse error comes as SystemError wrapping cv2.error
+        why = str(e.__cause__ or e).strip().splitlines()[-1]
+        raise LayoutError(f"{where}: not valid OpenCV YAML ({why})") from None
+    try:
+        if not fs.isOpened():
+            raise LayoutError(f"{where}: OpenCV cannot open it")
+        data = {}
+        for key in _MATRICES:
+            node = fs.getNode(key)
+            if node.empty():
+                continue
+            try:
+                m = node.mat()
+            except cv2.error:
+                raise LayoutError(f"{where}: {key}: its data does not hold rows*cols values") from None
+            if m is None:  # a plain {rows, cols, data} mapping, not !!opencv-matrix
+                if not node.isMap():
+                    raise LayoutError(f"{where}: {key} must be {{rows, cols, data}}")
+                d = node.getNode("data")
+                data[key] = {"rows": node.getNode("rows").real(), "cols": node.getNode("cols").real(),
+                             "data": [d.at(i).real() for i in range(d.size())] if d.isSeq() else None}
+            else:
+                m = np.atleast_2d(m)
+                data[key] = {"rows": m.shape[0], "cols": m.shape[1], "data": m.reshape(-1).tolist()}
+        return data
+    finally:
+        fs.release()
+
+
+def _yaml_load(path: Path, text: str, where: str) -> dict:
+    """calib.yaml: OpenCV FileStorage style (a ``%YAML`` directive -- OpenCV writes ``%YAML:1.0``
+    or ``%YAML 1.2`` -- or ``!!opencv-matrix`` tags) by cv2.FileStorage, plain YAML by PyYAML."""
+    if text.lstrip().startswith("%YAML") or "!!opencv-" in text:
+        return _opencv_load(path, where)
     import yaml
 
-    text = re.sub(r"^%YAML[: ]?1\.\d\s*$", "", text, flags=re.M)
-    text = re.sub(r"!!opencv-matrix", "", text)
-
-    class _Loader(yaml.SafeLoader):
-        pass
-
-    _Loader.add_multi_constructor("", lambda loader, suffix, node: loader.construct_mapping(node)
-                                  if isinstance(node, yaml.MappingNode) else None)
     try:
-        data = yaml.load(text, Loader=_Loader)
+        data = yaml.safe_load(text)
     except yaml.YAMLError as e:
         raise LayoutError(f"{where}: not valid YAML ({e})") from None
     if not isinstance(data, dict):
@@ -80,7 +110,7 @@ def read_calib_yaml(path: str | Path) -> Calibration:
         text = path.read_text()
     except FileNotFoundError:
         raise LayoutError(f"{path}: missing calib.yaml") from None
-    data = _yaml_load(text, str(path))
+    data = _yaml_load(path, text, str(path))
     mats = {k: _matrix(data, k, str(path)) for k in _MATRICES}
     try:
         return Calibration(mats["camera_matrix"], mats["dist_coeffs"].reshape(-1),
