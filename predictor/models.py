@@ -24,48 +24,16 @@ import torch
 from torch import nn
 from torchvision.models import segmentation as tv_seg
 
+from roadtrace.core.errors import RoadtraceError
+from roadtrace.core.registry import Registry
+
 # ImageNet statistics of torchvision's backbones, applied to RGB in [0, 1].
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
-class WeightsError(ValueError):
+class WeightsError(RoadtraceError):
     """A weights file cannot be read or does not fit the architecture."""
-
-
-@dataclass(frozen=True)
-class ArchSpec:
-    name: str
-    builder: Callable[..., nn.Module]  # builder(num_classes=...) -> torchvision model
-    backbone: str  # "resnet50" | "mobilenet_v3_large": which ImageNet state_dict fits
-    description: str
-
-
-ARCHS: dict[str, ArchSpec] = {}
-
-
-def register_arch(name: str, builder: Callable[..., nn.Module], backbone: str, description: str) -> None:
-    if name in ARCHS:
-        raise ValueError(f"arch {name!r}: already registered")
-    if backbone not in _BACKBONE_MAPPERS:
-        raise ValueError(f"arch {name!r}: unknown backbone kind {backbone!r}")
-    ARCHS[name] = ArchSpec(name, builder, backbone, description)
-
-
-def _deeplabv3_resnet50(num_classes: int) -> nn.Module:
-    return tv_seg.deeplabv3_resnet50(
-        weights=None, weights_backbone=None, num_classes=num_classes, aux_loss=False
-    )
-
-
-def _deeplabv3_mobilenet_v3_large(num_classes: int) -> nn.Module:
-    return tv_seg.deeplabv3_mobilenet_v3_large(
-        weights=None, weights_backbone=None, num_classes=num_classes, aux_loss=False
-    )
-
-
-def _lraspp_mobilenet_v3_large(num_classes: int) -> nn.Module:
-    return tv_seg.lraspp_mobilenet_v3_large(weights=None, weights_backbone=None, num_classes=num_classes)
 
 
 # --- backbone key mapping: ImageNet classifier state_dict -> segmentation model keys ---------
@@ -88,18 +56,55 @@ _BACKBONE_MAPPERS: dict[str, Callable[[str], str | None]] = {
     "mobilenet_v3_large": _map_mobilenet,
 }
 
-register_arch(
-    "deeplabv3_resnet50", _deeplabv3_resnet50, "resnet50",
-    "DeepLabv3, ResNet50 backbone (the paper's model)",
-)
-register_arch(
-    "deeplabv3_mobilenet_v3_large", _deeplabv3_mobilenet_v3_large, "mobilenet_v3_large",
-    "DeepLabv3, MobileNetV3-Large backbone (embedded CPUs)",
-)
-register_arch(
-    "lraspp_mobilenet_v3_large", _lraspp_mobilenet_v3_large, "mobilenet_v3_large",
-    "LR-ASPP, MobileNetV3-Large backbone (the fastest)",
-)
+
+@dataclass(frozen=True)
+class ArchSpec:
+    name: str
+    builder: Callable[..., nn.Module]  # builder(num_classes=...) -> torchvision model
+    backbone: str  # "resnet50" | "mobilenet_v3_large": which ImageNet state_dict fits
+    description: str
+
+
+_ARCH_REGISTRY = Registry("architecture", WeightsError)  # core.registry: the backbones' style too
+ARCHS: dict[str, ArchSpec] = {}  # name -> spec, filled by @register_arch
+
+
+def register_arch(name: str, backbone: str, description: str):
+    """Decorator on a builder function ``builder(num_classes) -> torchvision model``."""
+    if backbone not in _BACKBONE_MAPPERS:
+        raise ValueError(f"arch {name!r}: unknown backbone kind {backbone!r}")
+
+    def deco(builder):
+        _ARCH_REGISTRY.register(name, backbone=backbone, description=description)(builder)
+        ARCHS[name] = ArchSpec(name, builder, backbone, description)
+        return builder
+
+    return deco
+
+
+def list_archs() -> list[str]:
+    return _ARCH_REGISTRY.names()
+
+
+@register_arch("deeplabv3_resnet50", "resnet50", "DeepLabv3, ResNet50 backbone (the paper's model)")
+def _deeplabv3_resnet50(num_classes: int) -> nn.Module:
+    return tv_seg.deeplabv3_resnet50(
+        weights=None, weights_backbone=None, num_classes=num_classes, aux_loss=False
+    )
+
+
+@register_arch("deeplabv3_mobilenet_v3_large", "mobilenet_v3_large",
+               "DeepLabv3, MobileNetV3-Large backbone (embedded CPUs)")
+def _deeplabv3_mobilenet_v3_large(num_classes: int) -> nn.Module:
+    return tv_seg.deeplabv3_mobilenet_v3_large(
+        weights=None, weights_backbone=None, num_classes=num_classes, aux_loss=False
+    )
+
+
+@register_arch("lraspp_mobilenet_v3_large", "mobilenet_v3_large",
+               "LR-ASPP, MobileNetV3-Large backbone (the fastest)")
+def _lraspp_mobilenet_v3_large(num_classes: int) -> nn.Module:
+    return tv_seg.lraspp_mobilenet_v3_large(weights=None, weights_backbone=None, num_classes=num_classes)
 
 
 class RoadSegmenter(nn.Module):
@@ -123,15 +128,17 @@ class RoadSegmenter(nn.Module):
 
 def arch_spec(arch: str) -> ArchSpec:
     try:
-        return ARCHS[arch]
-    except KeyError:
-        raise WeightsError(f"arch: unknown architecture {arch!r} (known: {', '.join(ARCHS)})") from None
+        _ARCH_REGISTRY.entry(arch)
+    except WeightsError as e:
+        raise WeightsError("arch", e.reason()) from None
+    return ARCHS[arch]
 
 
 def build_segmenter(arch: str = "deeplabv3_resnet50", *, weights: str | Path | None = None) -> RoadSegmenter:
-    """Build ``arch`` with random weights, then load ``weights`` (a local file) if given."""
-    spec = arch_spec(arch)
-    seg = RoadSegmenter(spec.builder(num_classes=1), arch)
+    """Build ``arch`` (``create_*`` of the registry) with random weights, then load ``weights``
+    (a local file) if given."""
+    arch_spec(arch)
+    seg = RoadSegmenter(_ARCH_REGISTRY.create(arch, num_classes=1), arch)
     if weights is not None:
         load_weights_file(seg, weights)
     return seg

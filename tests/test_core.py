@@ -222,3 +222,28 @@ def test_config_choices_are_the_modules_tuples():
     assert config._CHOICES["camera_scoring"] is label.CAMERA_SCORINGS
     assert config._CHOICES["camera_negatives"] is discriminant.NEGATIVE_SOURCES
     assert set(prototype.SCORINGS) < set(label.CAMERA_SCORINGS)
+
+
+# --------------------------------------------------------------------------- registries
+def test_one_registry_style_for_backbones_and_archs():
+    from roadtrace.core.registry import Registry
+    from roadtrace.labeler.camera import registry as backbones
+    from roadtrace.predictor import models
+
+    assert isinstance(backbones.BACKBONES, Registry) and isinstance(models._ARCH_REGISTRY, Registry)
+    assert models.list_archs() == sorted(models.ARCHS)
+    assert "efficientnet-lite0" in backbones.list_backbones()
+    with pytest.raises(backbones.BackboneError, match="features: unknown backbone 'nope' .*known: .*efficientnet-lite0"):
+        backbones.create_backbone("nope")
+    with pytest.raises(models.WeightsError, match="arch: unknown architecture 'nope' .*known: .*deeplabv3_resnet50"):
+        models.build_segmenter("nope")
+    reg = Registry("thing")
+
+    @reg.register("a", colour="red")
+    def make_a(x):
+        return ("a", x)
+
+    assert reg.create("a", 3) == ("a", 3) and reg.entry("a").info == {"colour": "red"}
+    reg.register("a")(make_a)  # the same builder again: a no-op
+    with pytest.raises(ConfigError, match="'a' is already registered"):
+        reg.register("a")(lambda x: x)

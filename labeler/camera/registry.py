@@ -19,11 +19,11 @@ from __future__ import annotations
 
 import abc
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from roadtrace.core.errors import ConfigError
+from roadtrace.core.registry import Registry
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -33,23 +33,14 @@ class BackboneError(ConfigError):
     """A backbone cannot be created or fed: unknown name, bad checkpoint, bad input."""
 
 
-_REGISTRY: dict[str, Callable[..., "Backbone"]] = {}
+BACKBONES = Registry("backbone", BackboneError)  # core.registry: the one registry style
+_REGISTRY = BACKBONES.entries
 _BUILTIN_MODULES = ("roadtrace.labeler.camera.efficientnet", "roadtrace.labeler.camera.dinov2")
 
 
 def register_backbone(name: str):
     """Class/factory decorator: make ``create_backbone(name, ...)`` build it."""
-    if not isinstance(name, str) or not name:
-        raise BackboneError(f"register_backbone: name must be a non-empty string, got {name!r}")
-
-    def deco(factory):
-        existing = _REGISTRY.get(name)
-        if existing is not None and existing is not factory:
-            raise BackboneError(f"register_backbone: {name!r} is already registered to {existing!r}")
-        _REGISTRY[name] = factory
-        return factory
-
-    return deco
+    return BACKBONES.register(name)
 
 
 def _ensure_builtins() -> None:
@@ -62,7 +53,7 @@ def _ensure_builtins() -> None:
 def list_backbones() -> list[str]:
     """The registered backbone names, sorted."""
     _ensure_builtins()
-    return sorted(_REGISTRY)
+    return BACKBONES.names()
 
 
 def create_backbone(
@@ -75,12 +66,11 @@ def create_backbone(
     Further keyword arguments go to the backbone's constructor (e.g. ``layers``, ``stride``).
     """
     _ensure_builtins()
-    factory = _REGISTRY.get(name)
-    if factory is None:
-        raise BackboneError(
-            f"features: unknown backbone {name!r} (known: {', '.join(sorted(_REGISTRY))})"
-        )
-    return factory(checkpoint=checkpoint, device=device, **kw)
+    try:
+        entry = BACKBONES.entry(name)
+    except BackboneError as e:
+        raise BackboneError("features", e.reason()) from None
+    return entry.builder(checkpoint=checkpoint, device=device, **kw)
 
 
 def resolve_device(device: str | None) -> "torch.device":  # noqa: F821
