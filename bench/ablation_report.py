@@ -26,8 +26,9 @@ def main(argv=None) -> int:
     torch.set_num_threads(2)
     out = Path(args[0])
     out.mkdir(parents=True, exist_ok=True)
-    groups: dict[str, dict[str, list[int]]] = {}
+    groups: dict[str, dict[str, list[int]]] = {}  # kind -> row key -> [tp, fp, fn]
     frames: dict[str, int] = {}
+    labels: dict[str, str] = {}  # row key -> the paper's row label
     for d in args[1:]:
         seq = open_sequence(d)
         res = run_ablation(seq, progress=False)
@@ -37,16 +38,17 @@ def main(argv=None) -> int:
             frames[k] = frames.get(k, 0) + res["frames"]
             g = groups.setdefault(k, {})
             for row, v in res["rows"].items():
+                labels[row] = v["label"]
                 acc = g.setdefault(row, [0, 0, 0])
                 acc[0] += v["tp"]; acc[1] += v["fp"]; acc[2] += v["fn"]
-        print(f"{Path(d).name}: C+H+G+CRF {100 * res['rows']['C+H+G+CRF']['iou']:.1f}, "
-              f"H+G+CRF {100 * res['rows']['H+G+CRF']['iou']:.1f}", flush=True)
+        print(f"{Path(d).name}: C+H+G+CRF {100 * res['rows']['camera+height+gradient+crf']['iou']:.1f}, "
+              f"H+G+CRF {100 * res['rows']['height+gradient+crf']['iou']:.1f}", flush=True)
     kinds = [k for k in ("countryside", "suburb", "all") if k in groups]
     head = "configuration        " + "".join(f"{k} ({frames[k]} frames)".ljust(28) for k in kinds)
     print(head)
     print(" " * 21 + "".join("IoU   PRE   REC   F1      " for _ in kinds))
     for row in groups["all"]:
-        line = f"{row:<21}"
+        line = f"{labels[row]:<21}"
         for k in kinds:
             s = scores(*groups[k][row])
             line += " ".join(f"{100 * s[m]:5.1f}" for m in ("iou", "precision", "recall", "f1")) + "    "

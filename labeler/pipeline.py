@@ -132,8 +132,11 @@ class Autolabeler:
     def label(self, frame) -> FrameLabels:
         return self.label_batch([frame])[0]
 
-    def label_batch(self, frames: _Seq) -> list[FrameLabels]:
-        """Frames of one sequence, in order; the backbone sees them as one batch."""
+    def label_batch(self, frames: _Seq, features=None) -> list[FrameLabels]:
+        """Frames of one sequence, in order; the backbone sees them as one batch.
+
+        ``features``: this batch's backbone features when the caller already has them from
+        the same backbone (the ablation shares one pass between its rows); else computed."""
         frames = list(frames)
         if not frames:
             return []
@@ -144,7 +147,11 @@ class Autolabeler:
             trajs.append(fit_trajectory(f, self.config))
             t["trajectory"] = time.perf_counter() - t0
         feats = None
-        if self.camera is not None:
+        if self.camera is not None and features is not None:
+            if len(features) != len(frames):
+                raise ValueError(f"features: {len(features)} for {len(frames)} frames")
+            feats = features
+        elif self.camera is not None:
             t0 = time.perf_counter()
             shapes = {f.image.shape for f in frames}
             if len(shapes) == 1:

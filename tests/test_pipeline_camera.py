@@ -7,6 +7,7 @@ import pytest
 
 from roadtrace.labeler.ablation import ROWS, run_ablation
 from roadtrace.labeler.camera import create_backbone
+from roadtrace.labeler.config import LabelerConfig
 from roadtrace.labeler.fusion import confidence_fusion
 from roadtrace.labeler.layouts import open_sequence
 from roadtrace.labeler.metrics import Confusion, confusion
@@ -35,8 +36,9 @@ def _chunks(seq, n=4):
 
 
 def test_ablation_camera_rows_are_the_autolabel_output(seq, backbone):
-    rows = tuple(r for r in ROWS if r[0] in ("C", "C+H+G", "C+H+G+CRF"))
-    abl = run_ablation(seq, seq.config, backbone=backbone, rows=rows, progress=False)["rows"]
+    rows = tuple(r for r in ROWS if r.label in ("C", "C+H+G", "C+H+G+CRF"))
+    abl = {v["label"]: v for v in run_ablation(seq, seq.config, backbone=backbone, rows=rows,
+                                                progress=False)["rows"].values()}
     got = {}
     for name, crf, comps in (("C", False, ("camera",)), ("C+H+G", False, None),
                              ("C+H+G+CRF", True, None)):
@@ -138,3 +140,21 @@ def test_warm_up_reproduces_the_camera_with_other_lidar_cues(seq, backbone):
     resumed = lab.label(seq[3])
     np.testing.assert_array_equal(resumed.camera, sequential[3].camera)
     np.testing.assert_array_equal(resumed.soft, sequential[3].soft)
+
+
+def test_ablation_rows_explain_themselves():
+    from roadtrace.labeler.ablation import Row
+
+    keys = [r.key for r in ROWS]
+    assert keys == ["camera", "height", "gradient-no-threshold", "gradient", "height+gradient",
+                    "camera+height", "camera+gradient", "camera+height+gradient", "height+gradient+crf",
+                    "camera+height+gradient+crf"]
+    assert [r.label for r in ROWS] == ["C", "H", "G without threshold", "G", "H+G", "C+H", "C+G",
+                                       "C+H+G", "H+G+CRF", "C+H+G+CRF"]
+    # each row is an autolabel run: its flags, and the config it runs with
+    assert ROWS[-1].autolabel_args == "--components camera,height,gradient"
+    assert ROWS[1].autolabel_args == "--components height --no-crf"
+    assert ROWS[2].config(LabelerConfig()).gradient_threshold is False
+    assert Row(("gradient", "camera")).components == ("camera", "gradient")
+    with pytest.raises(ValueError, match="listed twice"):
+        run_ablation([], LabelerConfig(), rows=(ROWS[0], ROWS[0]), progress=False)
