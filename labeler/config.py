@@ -128,6 +128,8 @@ CAMERA_SCORINGS = ("discriminant",) + PROTOTYPE_SCORINGS  # camera.label
 NEGATIVE_SOURCES = ("lidar+top", "lidar", "top")  # camera.discriminant
 FEATURE_NORMALIZATIONS = ("tf", "imagenet")  # camera.efficientnet
 FUSION_MODES = ("mean", "confidence")  # fusion
+STAGE_NAMES = ("stem", "stage1", "stage2", "stage3", "stage4", "stage5", "stage6", "stage7",
+               "head")  # camera.efficientnet: the stages features_layers may name
 _CHOICES = {
     "occlusion_policy": OCCLUSION_POLICIES,
     "crf_mode": CRF_MODES,
@@ -174,8 +176,6 @@ def _validate_camera(cfg: LabelerConfig) -> None:
     if len(set(layers)) != len(layers):
         raise ConfigError(f"features_layers: a stage is named twice in {list(layers)}")
     if cfg.features == "efficientnet-lite0":
-        from roadtrace.labeler.camera.efficientnet import STAGE_NAMES
-
         bad = [x for x in layers if x not in STAGE_NAMES]
         if bad:
             raise ConfigError(f"features_layers: unknown stage {bad[0]!r} (known: {', '.join(STAGE_NAMES)})")

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..config import FEATURE_NORMALIZATIONS
+from ..config import FEATURE_NORMALIZATIONS, STAGE_NAMES
 from .registry import (
     Backbone,
     BackboneError,
@@ -37,7 +37,6 @@ from .registry import (
     register_backbone,
 )
 
-STAGE_NAMES = ("stem", "stage1", "stage2", "stage3", "stage4", "stage5", "stage6", "stage7", "head")
 STAGE_STRIDES = {"stem": 2, "stage1": 2, "stage2": 4, "stage3": 8, "stage4": 16, "stage5": 16,
                  "stage6": 32, "stage7": 32, "head": 32}
 STAGE_CHANNELS = {"stem": 32, "stage1": 16, "stage2": 24, "stage3": 40, "stage4": 80,
