@@ -39,6 +39,7 @@ def bench_arch(arch: str, height: int, width: int, iters: int, warmup: int, thre
     import onnxruntime as ort
     import torch
 
+    from roadtrace.core import contract
     from roadtrace.export.onnx_export import torch_to_onnx
     from roadtrace.export.verify import synthetic_frames
     from roadtrace.predictor.models import ContractSegmenter, build_segmenter
@@ -58,12 +59,12 @@ def bench_arch(arch: str, height: int, width: int, iters: int, warmup: int, thre
         sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     with torch.inference_mode():
         ref = module(x)[0].numpy()
-        prob = sess.run(["probability"], {"image": frame})[0]
+        prob = sess.run([contract.PROBABILITY], {contract.INPUT: frame})[0]
         # interleaved, so that load from other processes falls on both alike
         torch_ms, ort_ms = [], []
         for i in range(warmup + iters):
             a = _time(lambda: module(x), 0, 1)[0]
-            b = _time(lambda: sess.run(None, {"image": frame}), 0, 1)[0]
+            b = _time(lambda: sess.run(None, {contract.INPUT: frame}), 0, 1)[0]
             if i >= warmup:
                 torch_ms.append(a)
                 ort_ms.append(b)

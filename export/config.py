@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any, Mapping
 
 from roadtrace.core.errors import ConfigError
+from roadtrace.core.settings import check_overrides
 
 PRECISIONS = ("fp32", "fp16", "int8")
 MIN_OPSET = 13
@@ -94,12 +95,7 @@ def _validate(cfg: ExportConfig) -> None:
 
 
 def from_mapping(params: Mapping[str, Any], base: ExportConfig | None = None) -> ExportConfig:
-    if not isinstance(params, Mapping):
-        raise ConfigError(f"export config: expected a mapping, got {type(params).__name__}")
-    known = {f.name for f in fields(ExportConfig)}
-    for key in params:
-        if key not in known:
-            raise ConfigError(f"{key}: unknown export parameter (known: {', '.join(sorted(known))})")
+    params = check_overrides(params, ExportConfig, "export parameter")
     if base is None:
         return ExportConfig(**params)
     return dataclasses.replace(base, **params)

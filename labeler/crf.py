@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .config import CRF_MODES
+from .config import CRF_MODES, LabelerConfig
 FAST_SCALE = 0.4
 
 
@@ -35,12 +35,14 @@ class CRFError(ValueError):
 
 @dataclass(frozen=True)
 class CRFParams:
-    iterations: int = 10
-    gaussian_sxy: float = 5.0
-    gaussian_compat: float = 3.0
-    bilateral_sxy: float = 25.0
-    bilateral_srgb: float = 3.0
-    bilateral_compat: float = 4.0
+    """The dense CRF's parameters; the defaults are LabelerConfig's (the paper's), listed there once."""
+
+    iterations: int = LabelerConfig.crf_iterations
+    gaussian_sxy: float = LabelerConfig.crf_gaussian_sxy
+    gaussian_compat: float = LabelerConfig.crf_gaussian_compat
+    bilateral_sxy: float = LabelerConfig.crf_bilateral_sxy
+    bilateral_srgb: float = LabelerConfig.crf_bilateral_srgb
+    bilateral_compat: float = LabelerConfig.crf_bilateral_compat
 
     @classmethod
     def from_config(cls, cfg) -> "CRFParams":
@@ -143,8 +145,6 @@ def binary_label(image: np.ndarray, label: np.ndarray, config=None, crf: bool | 
     config has them, then ``"fast"`` at ``FAST_SCALE``.
     """
     if config is None:
-        from roadtrace.labeler.config import LabelerConfig
-
         config = LabelerConfig()
     use_crf = config.crf if crf is None else bool(crf)
     if not use_crf:

@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any, Mapping
 
 from roadtrace.core.device import check_device as _check_device
 from roadtrace.core.errors import ConfigError
+from roadtrace.core.settings import check_overrides
 from roadtrace.labeler.config import plain_dict
 
 def check_device(name: str, value: str) -> str:
@@ -119,13 +120,7 @@ def _validate(cfg: TrainConfig) -> None:
 
 def from_mapping(params: Mapping[str, Any], base: TrainConfig | None = None) -> TrainConfig:
     """Override ``base`` (default: the paper's values) with a flat mapping; unknown keys fail."""
-    if not isinstance(params, Mapping):
-        raise ConfigError(f"train config: expected a mapping, got {type(params).__name__}")
-    known = {f.name for f in fields(TrainConfig)}
-    for key in params:
-        if key not in known:
-            raise ConfigError(f"{key}: unknown training parameter (known: {', '.join(sorted(known))})")
-    values = dict(params)
+    values = check_overrides(params, TrainConfig, "training parameter")
     for key in ("data", "val_data"):
         if key in values and values[key] is not None and not isinstance(values[key], (list, tuple, str)):
             raise ConfigError(f"{key}: expected a list of directories, got {values[key]!r}")
