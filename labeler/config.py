@@ -14,8 +14,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 
-class ConfigError(ValueError):
-    """A configuration value is unknown, of the wrong type, or out of range."""
+from roadtrace.core.device import check_device
+from roadtrace.core.errors import ConfigError  # noqa: F401  (defined once, in core; .field names the key)
 
 
 def _vec3(x, y, z):
@@ -129,13 +129,23 @@ _NON_NEGATIVE = {
     "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",
     "crop_start", "camera_ridge", "min_trajectory_length",
 }
+# The choices of the string settings, listed once: the modules that act on them import them.
+OCCLUSION_POLICIES = ("stop", "discard")  # trajectory
+CRF_MODES = ("full", "fast")  # crf
+PROTOTYPE_SCORINGS = ("prototype", "kmeans", "knn")  # camera.prototype
+CAMERA_SCORINGS = ("discriminant",) + PROTOTYPE_SCORINGS  # camera.label
+NEGATIVE_SOURCES = ("lidar+top", "lidar", "top")  # camera.discriminant
+FEATURE_NORMALIZATIONS = ("tf", "imagenet")  # camera.efficientnet
+FUSION_MODES = ("mean", "confidence")  # fusion
+STAGE_NAMES = ("stem", "stage1", "stage2", "stage3", "stage4", "stage5", "stage6", "stage7",
+               "head")  # camera.efficientnet: the stages features_layers may name
 _CHOICES = {
-    "occlusion_policy": ("stop", "discard"),
-    "crf_mode": ("full", "fast"),
-    "camera_scoring": ("discriminant", "prototype", "kmeans", "knn"),
-    "camera_negatives": ("lidar+top", "lidar", "top"),
-    "features_normalization": ("tf", "imagenet"),
-    "fusion_mode": ("mean", "confidence"),
+    "occlusion_policy": OCCLUSION_POLICIES,
+    "crf_mode": CRF_MODES,
+    "camera_scoring": CAMERA_SCORINGS,
+    "camera_negatives": NEGATIVE_SOURCES,
+    "features_normalization": FEATURE_NORMALIZATIONS,
+    "fusion_mode": FUSION_MODES,
 }
 FEATURE_STRIDES = (2, 4, 8, 16, 32)
 
@@ -154,6 +164,7 @@ def _validate(cfg: LabelerConfig) -> None:
         if f.name in _UNIT_INTERVAL and not 0 <= v <= 1:
             raise ConfigError(f"{f.name}: must be in [0, 1], got {v}")
     _validate_camera(cfg)
+    check_device(cfg.features_device, "features_device")
     if cfg.occlusion_range_margin is not None and cfg.occlusion_range_margin < 0:
         raise ConfigError(f"occlusion_range_margin: must be >= 0 or null, got {cfg.occlusion_range_margin}")
     if cfg.min_trajectory_length > cfg.trajectory_length:
@@ -183,8 +194,6 @@ def _validate_camera(cfg: LabelerConfig) -> None:
     if len(set(layers)) != len(layers):
         raise ConfigError(f"features_layers: a stage is named twice in {list(layers)}")
     if cfg.features == "efficientnet-lite0":
-        from roadtrace.labeler.camera.efficientnet import STAGE_NAMES
-
         bad = [x for x in layers if x not in STAGE_NAMES]
         if bad:
             raise ConfigError(f"features_layers: unknown stage {bad[0]!r} (known: {', '.join(STAGE_NAMES)})")

@@ -10,8 +10,10 @@ from __future__ import annotations
 import struct
 
 import cv2
-import grpc
 import numpy as np
+
+from roadtrace.core import atomic
+from roadtrace.core.errors import InputError  # noqa: F401  (defined once, in core)
 
 # Enum values of roadtrace.v1 (segmentation.proto).
 PIXEL_FORMAT_RGB8, PIXEL_FORMAT_BGR8, PIXEL_FORMAT_GRAY8 = 1, 2, 3
@@ -22,20 +24,10 @@ _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
-class InputError(ValueError):
-    """Malformed input; ``str(e)`` is ``"<field>: <what is wrong>"``."""
-
-    code = grpc.StatusCode.INVALID_ARGUMENT
-
-    def __init__(self, field: str, message: str):
-        super().__init__(f"{field}: {message}")
-        self.field = field
-
-
 class TooLarge(InputError):
     """Well-formed input beyond a configured limit."""
 
-    code = grpc.StatusCode.RESOURCE_EXHAUSTED
+    status = "RESOURCE_EXHAUSTED"
 
 
 # --------------------------------------------------------------------------- images in
@@ -209,10 +201,13 @@ def read_mask(msg) -> np.ndarray:
         if len(msg.data) != h * w:
             raise InputError("mask.data", f"{len(msg.data)} bytes for a {h}x{w} mask")
         return np.frombuffer(msg.data, np.uint8).reshape(h, w) != 0
-    img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_GRAYSCALE)
-    if img is None or img.shape != (h, w):
+    try:
+        m = atomic.decode_mask(bytes(msg.data), what="mask.data")
+    except ValueError:
+        m = None
+    if m is None or m.shape != (h, w):
         raise InputError("mask.data", f"not a {h}x{w} PNG mask")
-    return img > 127
+    return m
 
 
 def read_soft(msg) -> np.ndarray:

@@ -7,11 +7,13 @@ from typing import Callable
 import grpc
 import numpy as np
 
+from roadtrace.core import contract
+
 from . import codec, protos
 from .codec import InputError
 from .config import ServiceConfig
 from .model import Segmenter
-from .rpc import Stats, abort_input, check_deadline, enum_value
+from .rpc import Stats, abort_input, check_deadline, enum_value, status_code
 
 pb = protos.load("segmentation_pb2")
 pb_grpc = protos.load("segmentation_pb2_grpc")
@@ -66,17 +68,17 @@ class SegmentServicer(pb_grpc.RoadSegmentationServicer):
                     self.stats.add("rejected")
                     yield pb.SegmentResponse(
                         id=req.id, index=i,
-                        error=pb.Error(code=e.code.value[0], message=f"requests[{i}].{e}"),
+                        error=pb.Error(code=status_code(e).value[0], message=f"requests[{i}].{e}"),
                     )
 
     def GetModelInfo(self, request, context):
         m = self.model.meta
         return pb.ModelInfo(
-            name=m.name, sha256=m.sha256, input_name="image",
+            name=m.name, sha256=m.sha256, input_name=contract.INPUT,
             input_height=m.input_height, input_width=m.input_width, threshold=m.threshold,
             color_order=m.color_order, layout=m.layout, arch=m.arch, precision=m.precision,
             version=m.version, trained_on=list(m.trained_on), metadata=m.metadata,
-            providers=list(m.providers), output_names=["probability", "mask"],
+            providers=list(m.providers), output_names=list(contract.OUTPUTS),
         )
 
 
