@@ -21,7 +21,8 @@ import pytest
 
 from roadtrace.labeler.config import ConfigError, from_mapping
 from roadtrace.labeler.layouts import LayoutError, kitti, kitti360, kitti_raw, open_sequence
-from roadtrace.labeler.trajectory import fit_trajectory, future_path_length, project
+from roadtrace.labeler.geometry import project_points
+from roadtrace.labeler.trajectory import fit_trajectory, future_path_length
 
 try:
     from tests import kitti360_copy
@@ -98,7 +99,7 @@ def test_intrinsics_scaled_from_s_rect_to_the_image(frame0):
     x = np.array([12.0, 1.5, -1.6, 1.0])
     h = P @ R0 @ kitti_raw.rigid(velo["R"], velo["T"]) @ x
     uv_full = h[:2] / h[2]
-    uv = project(x[None, :3], frame0.calib.K, frame0.calib.extrinsics)[0]
+    uv = project_points(x[None, :3], frame0.calib.K, frame0.calib.extrinsics)[0][0]
     np.testing.assert_allclose(uv, (uv_full + 0.5) * [sx, sy] - 0.5, atol=1e-9)
 
 
@@ -201,7 +202,7 @@ def test_future_positions_project_into_the_ego_lane_in_the_lower_half(frame0, tr
     sel = (xy[:, 0] > 6) & (xy[:, 0] < 40)
     assert sel.sum() >= 20
     pts = np.c_[xy[sel], np.full(sel.sum(), -1.73)]  # on the ground under the front axle
-    uv = project(pts, frame0.calib.K, frame0.calib.extrinsics)
+    uv = project_points(pts, frame0.calib.K, frame0.calib.extrinsics)[0]
     assert np.all(uv[:, 1] > 60) and np.all(uv[:, 1] < 125)  # lower half (and the bottom edge)
     assert np.all((uv[:, 0] > 190) & (uv[:, 0] < 212))
     inside = [cv2.pointPolygonTest(EGO_LANE_PX, (float(u), float(v)), False) >= 0
@@ -221,7 +222,7 @@ def _paint_lift(frame, raw, K, E) -> float:
     high = (refl / np.maximum(med[ring], 1e-3) > 1.8)[g]
     gray = cv2.cvtColor(frame.image, cv2.COLOR_RGB2GRAY)
     paint = gray.astype(np.int16) - cv2.medianBlur(gray, 9).astype(np.int16) > 35
-    ui = np.round(project(p[g], K, E)).astype(int)
+    ui = np.round(project_points(p[g], K, E)[0]).astype(int)
     ok = (ui[:, 0] >= 0) & (ui[:, 0] < frame.width) & (ui[:, 1] >= 0) & (ui[:, 1] < frame.height)
     on = paint[ui[ok, 1], ui[ok, 0]]
     h = high[ok]
