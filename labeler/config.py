@@ -69,6 +69,24 @@ class LabelerConfig:
     camera_negative_threshold: float = 0.2  # l_lidar <= this: a negative patch
     camera_negative_top_rows: float = 0.15  # share of the patch rows, from the top, negative
     camera_ridge: float = 0.01  # ridge penalty, relative to the mean feature variance
+    # --- beyond the paper (README "Beyond the paper"); defaults = off = the method --------
+    # Accumulated lidar labels (labeler.accumulate): the lidar labels of the next
+    # accumulate_frames frames, moved into this frame with the poses, fill this frame's lidar
+    # label where it is unknown ("unknown") or also where they are more sure ("confidence").
+    accumulate_frames: int = 0  # k; 0 = off
+    accumulate_max_distance: float = 100.0  # m of look-ahead: farther future frames are skipped
+    accumulate_fusion: str = "unknown"  # "unknown" | "confidence"
+    accumulate_occlusion_margin: float = 1.0  # m: a point of this scan nearer by this occludes
+    accumulate_max_gap: float = 2.0  # m: triangles whose shortest edge is longer are dropped
+    # A second road segment (labeler.segments): beyond a raised barrier, a flat run of a ring
+    # at road height restarts the gradient label.
+    second_segment: bool = False
+    segment_height_tolerance: float = 0.1  # m, |z - z_centre| of the run's points
+    segment_min_barrier: float = 0.2  # m, the barrier rises at least this above the centre
+    segment_max_barrier_width: float = 6.0  # m, from the first segment's end to the run
+    segment_min_width: float = 2.5  # m, planar length of the run
+    segment_max_width: float = 12.0  # m, longer runs are open ground, not a carriageway
+    segment_min_rings: int = 3  # consecutive kept rings with overlapping runs
     # --- 12. fusion --------------------------------------------------------------------------
     fusion_mode: str = "mean"  # "mean" (paper) | "confidence" (lidar weighs |2 l - 1|)
     # --- 13. dense CRF -----------------------------------------------------------------------
@@ -112,13 +130,15 @@ _POSITIVE = {
     "trajectory_length", "lidar_fov", "max_pcd2gnss_distance", "track_width",
     "max_center2wheel_distance", "height_label_std", "max_radial_dist",
     "gradient_label_std", "camera_label_std", "crf_gaussian_sxy", "crf_bilateral_sxy",
-    "crf_bilateral_srgb", "features_batch_size",
+    "crf_bilateral_srgb", "features_batch_size", "accumulate_max_distance",
+    "accumulate_max_gap", "segment_min_width", "segment_max_width", "segment_height_tolerance",
 }
 _UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold"}
 _NON_NEGATIVE = {
     "height_filter_threshold", "distance_filter_threshold", "occlusion_filter_pixel_threshold",
     "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",
-    "crop_start", "camera_ridge",
+    "crop_start", "camera_ridge", "accumulate_frames", "accumulate_occlusion_margin",
+    "segment_min_barrier", "segment_max_barrier_width", "segment_min_rings",
 }
 _CHOICES = {
     "occlusion_policy": ("stop", "discard"),
@@ -127,6 +147,7 @@ _CHOICES = {
     "camera_negatives": ("lidar+top", "lidar", "top"),
     "features_normalization": ("tf", "imagenet"),
     "fusion_mode": ("mean", "confidence"),
+    "accumulate_fusion": ("unknown", "confidence"),
 }
 FEATURE_STRIDES = (2, 4, 8, 16, 32)
 
@@ -147,6 +168,10 @@ def _validate(cfg: LabelerConfig) -> None:
     _validate_camera(cfg)
     if cfg.occlusion_range_margin is not None and cfg.occlusion_range_margin < 0:
         raise ConfigError(f"occlusion_range_margin: must be >= 0 or null, got {cfg.occlusion_range_margin}")
+    if cfg.segment_max_width < cfg.segment_min_width:
+        raise ConfigError(
+            f"segment_max_width: must be >= segment_min_width ({cfg.segment_min_width}), "
+            f"got {cfg.segment_max_width}")
     if not 0 < cfg.crf_scale <= 1:
         raise ConfigError(f"crf_scale: must be in (0, 1], got {cfg.crf_scale}")
     if cfg.lidar_fov > 360:

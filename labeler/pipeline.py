@@ -3,6 +3,13 @@
 ``Autolabeler`` carries the camera prototype from frame to frame (step 11), so frames of one
 sequence go through it in order; ``reset()`` between sequences, ``warm_up(seq, i)`` before
 starting in the middle of one (what a resumed or parallel run does).
+
+Beyond the paper (both off by default, see the README): ``accumulate_frames`` > 0 completes
+each frame's lidar label with the labels of the next frames (labeler.accumulate), which
+``label(frame, future=[...])`` takes, or ``label_at(seq, i)`` loads from the sequence (the
+runner's way: a chunk reads up to k frames past its end); ``second_segment`` restarts the
+gradient label past a median barrier (labeler.segments).  The camera learns from the lidar
+label as extended.
 """
 from __future__ import annotations
 
@@ -12,11 +19,15 @@ from typing import Iterable, Sequence as _Seq
 
 import numpy as np
 
+from collections import OrderedDict
+
+from .accumulate import ScanLabel, accumulate_frame, scan_label
 from .config import LabelerConfig
 from .crf import binary_label
 from .fusion import fuse_lidar_camera
 from .geometry import project_points
 from .lidar import LidarLabels, lidar_labels
+from .segments import apply_second_segment
 from .trajectory import Trajectory, fit_trajectory
 
 COMPONENTS = ("camera", "height", "gradient")
@@ -98,6 +109,8 @@ class Autolabeler:
         self.lidar_components = tuple(c for c in self.components if c != "camera")
         self.crf = bool(crf)
         self.camera = None
+        self._cues: OrderedDict = OrderedDict()  # frame key -> (traj, ll, ScanLabel)
+        self._frames: OrderedDict = OrderedDict()  # (id(seq), i) -> Frame, for label_at
         if "camera" in self.components:
             from .camera.label import CameraLabeler
 
@@ -106,6 +119,8 @@ class Autolabeler:
     # ---------------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget the camera prototype: a new sequence starts."""
+        self._cues.clear()
+        self._frames.clear()
         if self.camera is not None:
             self.camera.reset()
 
@@ -124,37 +139,108 @@ class Autolabeler:
             if traj.empty:
                 continue
             grid = cam.backbone.grid_shape(frame.height, frame.width)
-            lidar = self._camera_lidar(frame, traj, None)
+            future = self._future(seq, j) if self.accumulating else None
+            lidar = self._camera_lidar(frame, traj, None, future)
             if cam.enough_reference(traj.mask, grid, lidar):
                 feats = cam.backbone.features(frame.image[None])[0]
                 cam.label_from_features(feats, traj.mask, (frame.height, frame.width), lidar=lidar)
                 return True
         return False
 
-    def _camera_lidar(self, frame, traj: Trajectory, ll: LidarLabels | None) -> np.ndarray | None:
+    def _camera_lidar(self, frame, traj: Trajectory, ll: LidarLabels | None,
+                      future=None) -> np.ndarray | None:
         """The lidar pixel label the camera learns from: the label of the lidar cues that are
-        fused (H+G by default), None for the camera alone, so no cue enters that was not
-        asked for; reuses ``ll`` when given."""
+        fused (H+G by default, extended as configured), None for the camera alone, so no cue
+        enters that was not asked for; reuses ``ll`` when given."""
         if self.camera is None or not self.camera.needs_lidar or not self.lidar_components:
             return None
         if ll is None:
-            ll = lidar_labels(frame, traj, self.config, components=self.lidar_components)
-        return ll.pixel
+            ll = self._lidar(frame, traj)
+        return self._extended(frame, traj, ll, future)
+
+    # beyond the paper ------------------------------------------------------------------
+    @property
+    def accumulating(self) -> bool:
+        return self.config.accumulate_frames > 0 and bool(self.lidar_components)
+
+    def _lidar(self, frame, traj: Trajectory) -> LidarLabels:
+        ll = lidar_labels(frame, traj, self.config, components=self.lidar_components)
+        if self.config.second_segment:
+            ll = apply_second_segment(frame, traj, ll, self.config)
+        return ll
+
+    @staticmethod
+    def _key(frame) -> tuple:
+        p = frame.scan.points
+        return (frame.name, float(frame.poses.lat[0]), float(frame.poses.lon[0]),
+                float(frame.poses.azimuth[0]), len(p), float(p.sum()) if len(p) else 0.0)
+
+    def _cue(self, frame, traj: Trajectory | None = None):
+        """(traj, ll, ScanLabel) of a frame, cached while accumulating (a frame is a future
+        of the k frames before it, then labelled itself)."""
+        key = self._key(frame)
+        hit = self._cues.get(key)
+        if hit is None:
+            traj = traj if traj is not None else fit_trajectory(frame, self.config)
+            ll = self._lidar(frame, traj)
+            hit = (traj, ll, scan_label(frame, traj, ll.lidar))
+            self._cues[key] = hit
+            while len(self._cues) > self.config.accumulate_frames + 2:
+                self._cues.popitem(last=False)
+        return hit
+
+    def _extended(self, frame, traj: Trajectory, ll: LidarLabels, future) -> np.ndarray:
+        """The lidar pixel label, completed by the future frames' when accumulating."""
+        if not self.accumulating or not future:
+            return ll.pixel
+        k = self.config.accumulate_frames
+        records: list[ScanLabel] = [f if isinstance(f, ScanLabel) else self._cue(f)[2] for f in list(future)[:k]]
+        t0 = time.perf_counter()  # the futures' own steps 1-10 above are theirs, done early
+        out = accumulate_frame(frame, traj, ll.pixel, records, self.config)
+        self._accumulate_s = time.perf_counter() - t0
+        return out
+
+    def _future(self, seq, i: int) -> list:
+        return [self._load(seq, j) for j in range(i + 1, min(len(seq), i + 1 + self.config.accumulate_frames))]
+
+    def _load(self, seq, i: int):
+        key = (id(seq), i)
+        f = self._frames.get(key)
+        if f is None:
+            f = self._frames[key] = seq[i]
+            while len(self._frames) > self.config.accumulate_frames + 2:
+                self._frames.popitem(last=False)
+        return f
+
+    def label_at(self, seq, i: int):
+        """Frame ``i`` of ``seq`` and its labels, with the frames after it as the future
+        when accumulating (loaded once each and kept while they are needed)."""
+        if not self.accumulating:
+            frame = seq[i]
+            return frame, self.label(frame)
+        frame = self._load(seq, i)
+        return frame, self.label(frame, future=self._future(seq, i))
 
     # ---------------------------------------------------------------------------------
-    def label(self, frame) -> FrameLabels:
-        return self.label_batch([frame])[0]
+    def label(self, frame, future: _Seq | None = None) -> FrameLabels:
+        """One frame; ``future``: the frames after it (Frame or ScanLabel), used when
+        ``accumulate_frames`` > 0 (at most that many, the nearest first)."""
+        return self.label_batch([frame], None if future is None else [future])[0]
 
-    def label_batch(self, frames: _Seq) -> list[FrameLabels]:
-        """Frames of one sequence, in order; the backbone sees them as one batch."""
+    def label_batch(self, frames: _Seq, futures: _Seq | None = None) -> list[FrameLabels]:
+        """Frames of one sequence, in order; the backbone sees them as one batch.
+        ``futures``: per frame, its future frames (see :meth:`label`)."""
         frames = list(frames)
         if not frames:
             return []
+        futures = list(futures) if futures is not None else [None] * len(frames)
+        if len(futures) != len(frames):
+            raise PipelineError(f"futures: {len(futures)} lists for {len(frames)} frames")
         timings = [dict() for _ in frames]
         trajs = []
         for f, t in zip(frames, timings):
             t0 = time.perf_counter()
-            trajs.append(fit_trajectory(f, self.config))
+            trajs.append(self._cue(f)[0] if self.accumulating else fit_trajectory(f, self.config))
             t["trajectory"] = time.perf_counter() - t0
         feats = None
         if self.camera is not None:
@@ -169,22 +255,27 @@ class Autolabeler:
                 t["backbone"] = dt
         out = []
         for k, (frame, traj, t) in enumerate(zip(frames, trajs, timings)):
-            out.append(self._finish(frame, traj, None if feats is None else feats[k], t))
+            out.append(self._finish(frame, traj, None if feats is None else feats[k], t, futures[k]))
         return out
 
-    def _finish(self, frame, traj: Trajectory, feats, t: dict) -> FrameLabels:
+    def _finish(self, frame, traj: Trajectory, feats, t: dict, future=None) -> FrameLabels:
         cfg = self.config
         t0 = time.perf_counter()
         ll = None
         l_lidar = None
         if self.lidar_components:
-            ll = lidar_labels(frame, traj, cfg, components=self.lidar_components)
-            l_lidar = ll.pixel
-        t["lidar"] = time.perf_counter() - t0
+            ll = self._cue(frame, traj)[1] if self.accumulating else self._lidar(frame, traj)
+            t["lidar"] = time.perf_counter() - t0
+            self._accumulate_s = 0.0
+            l_lidar = self._extended(frame, traj, ll, future)
+            if self.accumulating:
+                t["accumulate"] = self._accumulate_s
+        else:
+            t["lidar"] = time.perf_counter() - t0
         l_cam, source = None, "off"
         if self.camera is not None:
             t0 = time.perf_counter()
-            lidar = self._camera_lidar(frame, traj, ll)
+            lidar = l_lidar if (self.camera.needs_lidar and self.lidar_components) else None
             cl = self.camera.label_from_features(feats, traj.mask, (frame.height, frame.width),
                                                  lidar=lidar)
             l_cam, source = cl.label, cl.source

@@ -160,8 +160,7 @@ def _label_indices(labeler, seq, out: Path, indices: list[int], bar=None) -> lis
             labeler.reset()
             labeler.warm_up(seq, i)
         t0 = time.perf_counter()
-        frame = seq[i]
-        labels = labeler.label(frame)
+        frame, labels = labeler.label_at(seq, i)  # reads frames past i when accumulating
         write_frame(out, frame, labels)
         stats.append({"frame": frame.name, "seconds": time.perf_counter() - t0,
                       "trajectory_rings": labels.n_trajectory_rings,

@@ -1,0 +1,166 @@
+"""Beyond the paper: a second road segment past a raised barrier (a median snowbank).
+
+The gradient label (method step 8) sums the upward steps walking out from the trajectory
+centre, so everything past a snowbank between two carriageways keeps the bank's climb and
+gets l_g ~ 0: "the gradient-based autolabeling can't handle two separate road segments".
+
+Here, per kept ring and side, the walk is read on past the point where the gradient label
+fell below 0.5 (the end of the first segment).  A *run* of consecutive points is a second
+segment when
+
+* it lies past a barrier: between the first segment's end and the run the ground rose at
+  least ``segment_min_barrier`` above the ring's centre, and the run starts within
+  ``segment_max_barrier_width`` metres (along the ring) of the first segment's end;
+* it is at road height: every point within ``segment_height_tolerance`` of the centre's z;
+* it is wide enough and not open ground: its length along the ring lies in
+  [``segment_min_width``, ``segment_max_width``];
+* it is continuous along the road: runs on at least ``segment_min_rings`` consecutive kept
+  rings on the same side whose lateral offsets (from the centre, across the heading) overlap.
+
+The run's points get a gradient label restarted at the run: G' = the sum of the ring's
+thresholded upward steps (same eps as step 8) from the run's first point, l_g = exp(-G'^2 /
+sigma_G^2).  The barrier itself and everything past the run keep their label.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+__all__ = ["ring_runs", "continuous_runs", "second_segment_gradient", "apply_second_segment"]
+
+_TWO_PI = 2.0 * np.pi
+
+
+def ring_runs(arc: np.ndarray, z_rel: np.ndarray, l_g: np.ndarray, height_tolerance: float,
+              min_barrier: float, max_barrier_width: float, min_width: float,
+              max_width: float) -> tuple[int, int] | None:
+    """The second segment of one walk (points ordered outward from the centre): ``arc`` (n,)
+    distance along the ring from the centre, ``z_rel`` (n,) height above the centre, ``l_g``
+    (n,) the gradient label.  Returns (first, last) indices (inclusive) or None."""
+    arc, z_rel, l_g = (np.asarray(x, float) for x in (arc, z_rel, l_g))
+    n = len(arc)
+    stop = np.flatnonzero(~(l_g >= 0.5))
+    if n == 0 or len(stop) == 0:
+        return None
+    b = int(stop[0])
+    rise = np.maximum.accumulate(np.where(np.arange(n) >= b, z_rel, -np.inf))
+    cand = (np.arange(n) > b) & (np.abs(z_rel) < height_tolerance) & (rise >= min_barrier)
+    if not cand.any():
+        return None
+    d = np.diff(np.concatenate([[0], cand.astype(np.int8), [0]]))
+    starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1
+    for s, e in zip(starts, ends):
+        if arc[s] - arc[b] > max_barrier_width:
+            return None  # runs farther out are past more than a median
+        width = arc[e] - arc[s]
+        if min_width <= width <= max_width:
+            return int(s), int(e)
+        if width > max_width:
+            return None  # open ground past a roadside bank
+    return None
+
+
+def continuous_runs(lat_lo: np.ndarray, lat_hi: np.ndarray, min_rings: int, slack: float = 1.0) -> np.ndarray:
+    """Which rings' runs (lateral intervals [lo, hi] per consecutive ring, NaN: no run) belong
+    to a chain of at least ``min_rings`` consecutive rings with overlapping intervals."""
+    lo, hi = np.asarray(lat_lo, float), np.asarray(lat_hi, float)
+    has = np.isfinite(lo) & np.isfinite(hi)
+    link = has[1:] & has[:-1] & (lo[1:] <= hi[:-1] + slack) & (lo[:-1] <= hi[1:] + slack)
+    keep = np.zeros(len(lo), dtype=bool)
+    i = 0
+    while i < len(lo):  # over rings (a few dozen), not points
+        if not has[i]:
+            i += 1
+            continue
+        j = i
+        while j < len(link) and link[j]:
+            j += 1
+        if j - i + 1 >= min_rings:
+            keep[i:j + 1] = True
+        i = j + 1
+    return keep
+
+
+def second_segment_gradient(points: np.ndarray, group: np.ndarray, centre: np.ndarray,
+                            heading: np.ndarray, l_g: np.ndarray, eps: np.ndarray,
+                            gradient_label_std: float, height_tolerance: float = 0.1,
+                            min_barrier: float = 0.2, max_barrier_width: float = 6.0,
+                            min_width: float = 2.5, max_width: float = 12.0,
+                            min_rings: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """The gradient label with second segments restarted (module docstring).
+
+    ``points`` (n, 3), ``group`` (n,) kept-ring position (0 = nearest) of each point,
+    ``centre`` (R, 3), ``heading`` (R,) radians, ``l_g`` (n,) the step-8 label, ``eps`` (R,)
+    its thresholds.  Returns (new l_g (n,), (n,) bool: in a second segment).
+    """
+    pts = np.asarray(points, float)
+    grp = np.asarray(group, np.int64)
+    centre = np.asarray(centre, float).reshape(-1, 3)
+    out = np.array(l_g, dtype=float, copy=True)
+    seg = np.zeros(len(pts), dtype=bool)
+    R = len(centre)
+    if len(pts) == 0 or R == 0:
+        return out, seg
+    az_c = np.arctan2(centre[:, 1], centre[:, 0])
+    phi = (np.arctan2(pts[:, 1], pts[:, 0]) - az_c[grp]) % _TWO_PI
+    right = phi > np.pi
+    walk = np.where(right, _TWO_PI - phi, phi)
+    normal = np.stack([np.cos(heading + np.pi / 2), np.sin(heading + np.pi / 2)], 1)
+    lateral = np.einsum("ij,ij->i", pts[:, :2] - centre[grp, :2], normal[grp])
+    order = np.argsort(grp * 8.0 + right * 4.0 + walk, kind="stable")
+    key = grp[order] * 2 + right[order]
+    bounds = np.concatenate([[0], np.flatnonzero(np.diff(key)) + 1, [len(order)]])
+    runs = {}  # (side, ring) -> indices into pts, outward order
+    lo = np.full((2, R), np.nan)
+    hi = np.full((2, R), np.nan)
+    for a, b in zip(bounds[:-1], bounds[1:]):  # one walk per ring and side
+        idx = order[a:b]
+        g, side = int(grp[idx[0]]), int(right[idx[0]])
+        p = pts[idx]
+        step = np.linalg.norm(np.diff(np.vstack([centre[g], p]), axis=0), axis=1)
+        r = ring_runs(np.cumsum(step), p[:, 2] - centre[g, 2], out[idx], height_tolerance,
+                      min_barrier, max_barrier_width, min_width, max_width)
+        if r is None:
+            continue
+        run = idx[r[0]:r[1] + 1]
+        runs[(side, g)] = run
+        lo[side, g], hi[side, g] = lateral[run].min(), lateral[run].max()
+    for side in (0, 1):
+        keep = continuous_runs(lo[side], hi[side], min_rings)
+        for g in np.flatnonzero(keep):
+            run = runs[(side, int(g))]
+            dz = np.diff(pts[run, 2], prepend=pts[run[0], 2])
+            G = np.cumsum(np.where(dz >= eps[g], dz, 0.0))
+            out[run] = np.exp(-(G * G) / (gradient_label_std * gradient_label_std))
+            seg[run] = True
+    return out, seg
+
+
+def apply_second_segment(frame, traj, ll, cfg):
+    """``ll`` (labeler.lidar.LidarLabels of ``frame``) with second segments in its gradient
+    label, its lidar label and pixel label redone; unchanged without a gradient component
+    or a trajectory."""
+    from .lidar import combine_labels, point_pixel_label
+
+    if "gradient" not in ll.components or traj.empty:
+        return ll
+    ring_pos = np.full(frame.scan.n_rings, -1, dtype=np.int64)
+    ring_pos[traj.ring] = np.arange(len(traj.ring))
+    sel = np.flatnonzero(traj.fov)
+    grp = ring_pos[frame.scan.ring[sel]]
+    sel, grp = sel[grp >= 0], grp[grp >= 0]
+    new, seg = second_segment_gradient(
+        frame.scan.points[sel], grp, traj.center, traj.heading, ll.gradient[sel], ll.eps,
+        cfg.gradient_label_std, cfg.segment_height_tolerance, cfg.segment_min_barrier,
+        cfg.segment_max_barrier_width, cfg.segment_min_width, cfg.segment_max_width,
+        cfg.segment_min_rings)
+    if not seg.any():
+        return ll
+    l_g = ll.gradient.copy()
+    l_g[sel] = new
+    chosen = [{"height": ll.height, "gradient": l_g}[k] for k in ll.components]
+    lidar = combine_labels(chosen)
+    pixel = point_pixel_label(traj, lidar, frame.scan.ring, (frame.height, frame.width),
+                              frame.calib.K, frame.calib.extrinsics)
+    return dataclasses.replace(ll, gradient=l_g, lidar=lidar, pixel=pixel)
