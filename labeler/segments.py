@@ -10,10 +10,11 @@ segment when
 
 * it lies past a barrier: between the first segment's end and the run the ground rose at
   least ``segment_min_barrier`` above the ring's centre, and the run starts within
-  ``segment_max_barrier_width`` metres (along the ring) of the first segment's end;
+  ``segment_max_barrier_width`` metres (across the road) of the first segment's end;
 * it is at road height: every point within ``segment_height_tolerance`` of the centre's z;
-* it is wide enough and not open ground: its length along the ring lies in
-  [``segment_min_width``, ``segment_max_width``];
+* it is wide enough and not open ground: its width across the road lies in
+  [``segment_min_width``, ``segment_max_width``], and it ends inside the ring's points (at an
+  edge; a run cut by the field of view could be a field behind a roadside bank);
 * it is continuous along the road: runs on at least ``segment_min_rings`` consecutive kept
   rings on the same side whose lateral offsets (from the centre, across the heading) overlap.
 
@@ -32,14 +33,16 @@ __all__ = ["ring_runs", "continuous_runs", "second_segment_gradient", "apply_sec
 _TWO_PI = 2.0 * np.pi
 
 
-def ring_runs(arc: np.ndarray, z_rel: np.ndarray, l_g: np.ndarray, height_tolerance: float,
+def ring_runs(lateral: np.ndarray, z_rel: np.ndarray, l_g: np.ndarray, height_tolerance: float,
               min_barrier: float, max_barrier_width: float, min_width: float,
               max_width: float) -> tuple[int, int] | None:
-    """The second segment of one walk (points ordered outward from the centre): ``arc`` (n,)
-    distance along the ring from the centre, ``z_rel`` (n,) height above the centre, ``l_g``
-    (n,) the gradient label.  Returns (first, last) indices (inclusive) or None."""
-    arc, z_rel, l_g = (np.asarray(x, float) for x in (arc, z_rel, l_g))
-    n = len(arc)
+    """The second segment of one walk (points ordered outward from the centre): ``lateral``
+    (n,) distance across the road from the centre (along the heading's normal, outward),
+    ``z_rel`` (n,) height above the centre, ``l_g`` (n,) the gradient label.  Widths are
+    measured across the road: along the ring a cone climbing a bank's face runs metres
+    forward.  Returns (first, last) indices (inclusive) or None."""
+    lateral, z_rel, l_g = (np.asarray(x, float) for x in (lateral, z_rel, l_g))
+    n = len(lateral)
     stop = np.flatnonzero(~(l_g >= 0.5))
     if n == 0 or len(stop) == 0:
         return None
@@ -51,9 +54,11 @@ def ring_runs(arc: np.ndarray, z_rel: np.ndarray, l_g: np.ndarray, height_tolera
     d = np.diff(np.concatenate([[0], cand.astype(np.int8), [0]]))
     starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1
     for s, e in zip(starts, ends):
-        if arc[s] - arc[b] > max_barrier_width:
+        if lateral[s] - lateral[b] > max_barrier_width:
             return None  # runs farther out are past more than a median
-        width = arc[e] - arc[s]
+        width = lateral[e] - lateral[s]
+        if e == n - 1:
+            return None  # open: the scan (field of view) ends before the run does
         if min_width <= width <= max_width:
             return int(s), int(e)
         if width > max_width:
@@ -118,8 +123,8 @@ def second_segment_gradient(points: np.ndarray, group: np.ndarray, centre: np.nd
         idx = order[a:b]
         g, side = int(grp[idx[0]]), int(right[idx[0]])
         p = pts[idx]
-        step = np.linalg.norm(np.diff(np.vstack([centre[g], p]), axis=0), axis=1)
-        r = ring_runs(np.cumsum(step), p[:, 2] - centre[g, 2], out[idx], height_tolerance,
+        outward = -lateral[idx] if side else lateral[idx]  # the right walk goes to -lateral
+        r = ring_runs(outward, p[:, 2] - centre[g, 2], out[idx], height_tolerance,
                       min_barrier, max_barrier_width, min_width, max_width)
         if r is None:
             continue
