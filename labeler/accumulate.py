@@ -11,13 +11,15 @@ farther along the road about to be driven) are
    frame t already knows (its own centres, then those of the future frames aligned before
    it) and a height offset plus a slope along the future frame's range is fitted;
 3. projected into frame t's image and interpolated per pixel with the future frame's own
-   ring ladder (method step 10), dropping triangles whose shortest edge exceeds
-   ``accumulate_max_gap`` (a hole in its scan) and cutting above that frame's farthest sure
-   road;
+   ring ladder (method step 10; made once per frame in its own azimuth order, see
+   :func:`scan_label`), dropping triangles whose shortest edge exceeds
+   ``accumulate_max_gap`` (a hole in its scan) or with a hidden corner (4), and cutting
+   above that frame's farthest sure road;
 4. dropped where frame t's own scan has something in front (:func:`occluded_by`, the
    trajectory's occlusion rule with planar range for "nearer": a point of frame t's scan at
    least ``accumulate_occlusion_margin`` nearer that appears above it within
-   ``occlusion_filter_pixel_threshold`` pixels), tested per point before the interpolation
+   ``accumulate_occlusion_pixels`` pixels: 4, not the trajectory's 10, which would hide a
+   road edge behind the bank beside it), tested per point before the interpolation
    (hidden points take no part) and per labelled pixel after it, with the range interpolated
    like the label (a triangle can span an obstacle its corners do not see);
 5. fused with frame t's own pixel label (:func:`fuse_accumulated`): where it is unknown
@@ -64,24 +66,30 @@ class ScanLabel:
     ring: np.ndarray  # (n,) ring of each point, -1 for the two origin wheel points
     centres: np.ndarray  # (R, 3) its trajectory centres, near to far
     pose: np.ndarray  # (3,) latitude, longitude (deg), azimuth (deg clockwise from north)
+    triangles: np.ndarray = None  # (T, 3) its ring ladder (own azimuth order), gaps dropped
 
     @property
     def empty(self) -> bool:
         return len(self.centres) == 0
 
 
-def scan_label(frame, traj, point_label: np.ndarray) -> ScanLabel:
+def scan_label(frame, traj, point_label: np.ndarray, max_gap: float = 2.0) -> ScanLabel:
     """A frame's :class:`ScanLabel` from its trajectory and per-point lidar label (aligned
-    with ``frame.scan.points``, NaN unknown)."""
+    with ``frame.scan.points``, NaN unknown).  Its ring ladder is made here once, in its own
+    azimuth order (seen from a frame behind, a forward arc keeps that order), without the
+    triangles whose shortest edge exceeds ``max_gap`` m (a hole in the scan)."""
     pose = np.array([frame.poses.lat[0], frame.poses.lon[0], frame.poses.azimuth[0]], float)
     if traj.empty:
-        return ScanLabel(np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 3)), pose)
+        return ScanLabel(np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 3)), pose,
+                         np.zeros((0, 3), np.int64))
     vals = np.asarray(point_label, float)
     known = np.flatnonzero(np.isfinite(vals))
     pts = np.concatenate([frame.scan.points[known], np.stack([traj.origin_left, traj.origin_right])])
-    return ScanLabel(pts, np.concatenate([vals[known], [1.0, 1.0]]),
-                     np.concatenate([frame.scan.ring[known].astype(np.int64), [-1, -1]]),
-                     np.asarray(traj.center, float), pose)
+    ring = np.concatenate([frame.scan.ring[known].astype(np.int64), [-1, -1]])
+    order_uv = np.stack([-np.arctan2(pts[:, 1], pts[:, 0]), np.zeros(len(pts))], 1)
+    tri = gap_triangles(ring_ladder_triangles(order_uv, ring), pts, max_gap)
+    return ScanLabel(pts, np.concatenate([vals[known], [1.0, 1.0]]), ring,
+                     np.asarray(traj.center, float), pose, tri)
 
 
 # --------------------------------------------------------------------------------------
@@ -232,34 +240,35 @@ def gap_triangles(triangles: np.ndarray, points: np.ndarray, max_gap: float) -> 
     return tri[e <= max_gap]
 
 
-def future_pixel_label(points_t: np.ndarray, values: np.ndarray, ring: np.ndarray,
+def future_pixel_label(points_t: np.ndarray, values: np.ndarray, triangles: np.ndarray,
                        visible: np.ndarray, K: np.ndarray, extrinsics: np.ndarray,
-                       shape: tuple[int, int], max_gap: float, sure: float = 0.999,
+                       shape: tuple[int, int], sure: float = 0.999,
                        occluder: "Occluder | None" = None, margin: float = 1.0,
                        need: np.ndarray | None = None) -> np.ndarray:
     """Pixel label in frame t of one future frame's points already moved into frame t
-    (``points_t``), keeping only ``visible`` ones: its ring ladder, gap triangles dropped,
-    unknown above its farthest sure row.  ``occluder``: frame t's scan (:class:`Occluder`);
-    a labelled pixel is then unknown where it is hidden (nearer by ``margin``), its range interpolated like the label (a triangle between visible
-    points can still span an obstacle).  ``need`` (H, W) bool: the pixels the caller will
-    use (others are left unknown, unchecked).  (H, W) float32, NaN unknown."""
+    (``points_t``): its ``triangles`` whose corners are all ``visible`` and in front of the
+    camera, rasterized, unknown above its farthest sure row.  ``occluder``: frame t's scan
+    (:class:`Occluder`); a labelled pixel is then unknown where it is hidden (nearer by
+    ``margin``), its range interpolated like the label (a triangle can span an obstacle
+    its corners do not see).  ``need`` (H, W) bool: the pixels the caller will use (others
+    are left unknown, unchecked).  (H, W) float32, NaN unknown."""
+    H, W = shape
     uv = project(points_t, K, extrinsics)
-    use = np.flatnonzero(np.asarray(visible, bool) & np.isfinite(uv[:, 0]) & np.isfinite(values))
-    tri = ring_ladder_triangles(uv[use], np.asarray(ring)[use])
-    tri = gap_triangles(tri, points_t[use], max_gap)
+    ok = np.asarray(visible, bool) & np.isfinite(uv[:, 0]) & np.isfinite(values)
+    tri = np.asarray(triangles, np.int64).reshape(-1, 3)
+    tri = tri[ok[tri].all(axis=1)]
     if need is not None and len(tri):  # only triangles with a corner where a label is needed
-        H, W = shape
-        c = np.round(uv[use]).astype(np.int64)
+        c = np.round(np.nan_to_num(uv, nan=-1.0)).astype(np.int64)
         out_img = (c[:, 0] < 0) | (c[:, 0] >= W) | (c[:, 1] < 0) | (c[:, 1] >= H)
         wanted = out_img | need[np.clip(c[:, 1], 0, H - 1), np.clip(c[:, 0], 0, W - 1)]
         tri = tri[wanted[tri].any(axis=1)]
-    label = rasterize_triangles(uv[use], np.asarray(values, float)[use], tri, shape)
+    label = rasterize_triangles(uv, np.asarray(values, float), tri, shape)
     if need is not None:
         label[~need] = np.nan
     if occluder is not None:
-        rng = rasterize_triangles(uv[use], np.hypot(points_t[use, 0], points_t[use, 1]), tri, shape)
+        rng = rasterize_triangles(uv, np.hypot(points_t[:, 0], points_t[:, 1]), tri, shape)
         px = np.flatnonzero(np.isfinite(label.reshape(-1)) & np.isfinite(rng.reshape(-1)))
-        puv = np.stack([px % shape[1], px // shape[1]], 1).astype(float)
+        puv = np.stack([px % W, px // W], 1).astype(float)
         hidden = occluder(puv, rng.reshape(-1)[px], margin)
         label.reshape(-1)[px[hidden]] = np.nan
     return beyond_range_cut(label, sure)
@@ -300,7 +309,7 @@ def accumulate_frame(frame, traj, own_pixel: np.ndarray | None, future: list[Sca
     (:class:`ScanLabel` of frames t+1.., in order) as the module docstring describes.
 
     ``cfg`` gives accumulate_max_distance, accumulate_fusion, accumulate_occlusion_margin,
-    accumulate_max_gap and occlusion_filter_pixel_threshold.  ``info`` (a dict) receives per
+    accumulate_occlusion_pixels and accumulate_max_gap.  ``info`` (a dict) receives per
     future frame its vertical fit and how many points it kept.
     """
     shape = (frame.height, frame.width)
@@ -309,7 +318,7 @@ def accumulate_frame(frame, traj, own_pixel: np.ndarray | None, future: list[Sca
     # frame t's scan as the occluder, its planar range
     sel = np.flatnonzero(traj.fov)
     occluder = Occluder(traj.uv[sel], np.hypot(frame.scan.points[sel, 0], frame.scan.points[sel, 1]),
-                        cfg.occlusion_filter_pixel_threshold)
+                        cfg.accumulate_occlusion_pixels)
     margin = cfg.accumulate_occlusion_margin
     H, W = shape
     # the road profile known so far: the front-axle centre and frame t's centres
@@ -338,12 +347,16 @@ def accumulate_frame(frame, traj, own_pixel: np.ndarray | None, future: list[Sca
         cen[:, 2] += a + b * np.hypot(f.centres[:, 0], f.centres[:, 1])
         ref.append(np.stack([np.hypot(cen[:, 0], cen[:, 1]), cen[:, 2]], 1))
         uv = project(pts, K, ext)
-        # points far outside the image only matter as vertices of triangles that reach it
-        inside = (uv[:, 0] > -0.5 * W) & (uv[:, 0] < 1.5 * W) & (uv[:, 1] > -0.5 * H) & (uv[:, 1] < 1.5 * H)
-        pts, vals, ring, uv = pts[inside], f.values[inside], f.ring[inside], uv[inside]
-        visible = ~occluder(uv, np.hypot(pts[:, 0], pts[:, 1]), margin)
+        # points far outside the image are only corners of triangles that reach into it
+        inside = np.flatnonzero((uv[:, 0] > -0.5 * W) & (uv[:, 0] < 1.5 * W) & (uv[:, 1] > -0.5 * H)
+                                & (uv[:, 1] < 1.5 * H))
+        visible = np.ones(len(pts), dtype=bool)
+        visible[inside] = ~occluder(uv[inside], np.hypot(pts[inside, 0], pts[inside, 1]), margin)
+        tri = f.triangles if f.triangles is not None else gap_triangles(
+            ring_ladder_triangles(np.stack([-np.arctan2(f.points[:, 1], f.points[:, 0]),
+                                            np.zeros(len(f.points))], 1), f.ring), f.points, cfg.accumulate_max_gap)
         need = None if cfg.accumulate_fusion == "confidence" else np.isnan(out)
-        label = future_pixel_label(pts, vals, ring, visible, K, ext, shape, cfg.accumulate_max_gap,
+        label = future_pixel_label(pts, f.values, tri, visible, K, ext, shape,
                                    occluder=occluder, margin=margin, need=need)
         out = fuse_accumulated(out, [label], cfg.accumulate_fusion)
         used = True

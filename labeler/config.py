@@ -77,6 +77,8 @@ class LabelerConfig:
     accumulate_max_distance: float = 100.0  # m of look-ahead: farther future frames are skipped
     accumulate_fusion: str = "unknown"  # "unknown" | "confidence"
     accumulate_occlusion_margin: float = 1.0  # m: a point of this scan nearer by this occludes
+    accumulate_occlusion_pixels: float = 4.0  # px window of that rule (the trajectory's 10 px
+    # hides a road edge behind the bank beside it)
     accumulate_max_gap: float = 2.0  # m: triangles whose shortest edge is longer are dropped
     # A second road segment (labeler.segments): beyond a raised barrier, a flat run of a ring
     # at road height restarts the gradient label.
@@ -138,6 +140,7 @@ _NON_NEGATIVE = {
     "height_filter_threshold", "distance_filter_threshold", "occlusion_filter_pixel_threshold",
     "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",
     "crop_start", "camera_ridge", "accumulate_frames", "accumulate_occlusion_margin",
+    "accumulate_occlusion_pixels",
     "segment_min_barrier", "segment_max_barrier_width", "segment_min_rings",
 }
 _CHOICES = {

@@ -183,7 +183,7 @@ class Autolabeler:
         if hit is None:
             traj = traj if traj is not None else fit_trajectory(frame, self.config)
             ll = self._lidar(frame, traj)
-            hit = (traj, ll, scan_label(frame, traj, ll.lidar))
+            hit = (traj, ll, scan_label(frame, traj, ll.lidar, self.config.accumulate_max_gap))
             self._cues[key] = hit
             while len(self._cues) > self.config.accumulate_frames + 2:
                 self._cues.popitem(last=False)

@@ -169,14 +169,14 @@ def test_off_and_no_future_give_todays_label(drive):
 
 def test_nothing_behind_an_obstacle_in_this_frames_view():
     # a van stands 34 m ahead when frame t is taken and has gone when the later scans are
-    van = Box((34.0, -1.2, GROUND_Z), (38.5, 1.2, GROUND_Z + 2.4))
+    van = Box((34.0, -0.9, GROUND_Z), (38.5, 0.9, GROUND_Z + 2.4))
     # every beam of a VLP-32C, so the van's face is scanned up to its roof
     t = make_frame(cast(VLP32C_ELEVATIONS, boxes=banks() + [van], max_range=45.0),
                    poses=_poses_from(0.0), name="t")
     fut = [_frame(10.0 * j, name=f"t+{j}", reach=45.0) for j in (1, 2)]
     acc = _label(t, fut, 2)
-    sil = polygon_mask(np.array([[34.0, 1.0, GROUND_Z + 0.2], [34.0, 1.0, GROUND_Z + 2.2],
-                                 [34.0, -1.0, GROUND_Z + 2.2], [34.0, -1.0, GROUND_Z + 0.2]]),
+    sil = polygon_mask(np.array([[34.0, 0.8, GROUND_Z + 0.2], [34.0, 0.8, GROUND_Z + 2.2],
+                                 [34.0, -0.8, GROUND_Z + 2.2], [34.0, -0.8, GROUND_Z + 0.2]]),
                        t.calib.K, t.calib.extrinsics, (t.height, t.width))
     assert sil.sum() > 200
     assert not (acc.lidar[sil] > 0.5).any()  # the van's face is not labelled road
@@ -248,3 +248,37 @@ def test_accumulate_frame_respects_max_distance(drive):
     assert info["future"][0]["kept"] > 0 and all(e["kept"] == 0 for e in info["future"][1:])
     far = _road_band(t, REACH + 14, REACH + 25)
     assert np.isnan(out[far]).mean() > 0.9
+
+
+class _SpyCamera:
+    """Stands in for the camera cue: records the lidar label it is taught with."""
+
+    needs_lidar = True
+
+    class backbone:  # noqa: N801 - the attribute the pipeline reads
+        @staticmethod
+        def features(images):
+            return [None] * len(images)
+
+    def __init__(self):
+        self.taught = []
+
+    def label_from_features(self, feats, traj_mask, shape, lidar=None):
+        from types import SimpleNamespace
+
+        self.taught.append(None if lidar is None else lidar.copy())
+        return SimpleNamespace(label=np.full(shape, 0.5, np.float32), source="current")
+
+    def reset(self):
+        pass
+
+
+def test_the_camera_learns_from_the_extended_lidar_label(drive):
+    t, fut = drive
+    lab = Autolabeler(LabelerConfig(accumulate_frames=3), components=LIDAR, crf=False)
+    lab.camera = spy = _SpyCamera()
+    out = lab.label(t, future=fut)
+    band = _road_band(t, REACH + 4, REACH + 25)
+    assert len(spy.taught) == 1
+    np.testing.assert_array_equal(spy.taught[0], out.lidar)  # the extended label, not the own
+    assert (spy.taught[0][band] > 0.9).mean() > 0.9
