@@ -8,7 +8,9 @@ Accumulation (``accumulate_frames`` = each k): per k, summed over frames with gr
   accumulation is for: recall and precision there, of the lidar label alone (l > 0.5) and of
   the final mask;
 * ``frame``: the final mask's IoU / precision / recall over the whole frame;
-* ``accumulate_ms``: the time per frame accumulation added (the Autolabeler's own timing).
+* ``accumulate_ms``: the time per frame accumulation added (the Autolabeler's own timing),
+  beside ``lidar_steps_ms``, the same frames' own steps 1-10 in the same run (the ratio is
+  what survives a loaded machine; frames with fewer than k frames after them left out).
 
 Second segment (``--segment``: off and on): GT road components that the trajectory mask does
 not touch are the *other segment* (an oncoming carriageway past a median); its recall, the
@@ -96,11 +98,12 @@ def run_accumulation(seqs, ks, components, crf, frames, segment=False) -> dict:
             cfg = seq.config.replace(accumulate_frames=k, second_segment=segment)
             lab = Autolabeler(cfg, components=components, crf=crf)
             c = dict(btp=0, bfp=0, bfn=0, ltp=0, lfp=0, lfn=0, tp=0, fp=0, fn=0)
-            acc_s, nf = [], 0
+            acc_s, lid_s, nf = [], [], 0
             t0 = time.perf_counter()
             for i in range(n):
                 frame, fl = lab.label_at(seq, i)
                 acc_s.append(fl.timings.get("accumulate", 0.0))
+                lid_s.append(fl.timings.get("trajectory", 0.0) + fl.timings.get("lidar", 0.0))
                 gt = frame.gt_mask
                 if gt is None:
                     continue
@@ -122,6 +125,8 @@ def run_accumulation(seqs, ks, components, crf, frames, segment=False) -> dict:
                 "beyond_lidar": _mask_scores(c["ltp"], c["lfp"], c["lfn"]),
                 "frame": _mask_scores(c["tp"], c["fp"], c["fn"]),
                 "accumulate_ms": round(1000 * float(np.mean(acc_s[: max(1, n - k)])), 2),
+                # the same frames' own steps 1-10 in the same run: the ratio survives a loaded box
+                "lidar_steps_ms": round(1000 * float(np.mean(lid_s[: max(1, n - k)])), 2),
                 "seconds": round(time.perf_counter() - t0, 1),
             }
             print(f"{name} k={k}: {json.dumps(res[str(k)])}", file=sys.stderr, flush=True)

@@ -170,9 +170,9 @@ def fit_vertical(ref_r: np.ndarray, ref_z: np.ndarray, r: np.ndarray, z: np.ndar
 class Occluder:
     """Frame t's scan as the occluder of :func:`occluded_by`, sorted once per frame.
 
-    Column bins of a quarter threshold: per bin, scene points sorted by planar range with a
-    running minimum of v; a query reads the bins its window covers (so the window is up to a
-    quarter threshold wider than |du| < threshold on each side).
+    Column bins of half the threshold: per bin, scene points sorted by planar range with a
+    running minimum of v; a query reads the five bins around its own (so the window is
+    |du| < threshold, widened by up to half the threshold on one side).
     """
 
     def __init__(self, scene_uv: np.ndarray, scene_rng: np.ndarray, pixel_threshold: float):
@@ -183,7 +183,7 @@ class Occluder:
         self.empty = self.thr <= 0 or not ok.any()
         if self.empty:
             return
-        self.w = self.thr / 4.0
+        self.w = self.thr / 2.0
         su, sv, sr = su[ok], sv[ok], sr[ok]
         sb = np.floor(su / self.w).astype(np.int64)
         self.b0 = sb.min()
@@ -207,7 +207,7 @@ class Occluder:
         qv = uv[q, 1]
         hit = np.zeros(len(q), dtype=bool)
         last = self.sb[-1]
-        for o in range(-4, 5):
+        for o in range(-2, 3):
             b = qb + o
             pos = np.searchsorted(self.key, b * self.big_r + qr, side="left") - 1
             pc = np.clip(pos, 0, len(self.key) - 1)
@@ -244,14 +244,15 @@ def future_pixel_label(points_t: np.ndarray, values: np.ndarray, triangles: np.n
                        visible: np.ndarray, K: np.ndarray, extrinsics: np.ndarray,
                        shape: tuple[int, int], sure: float = 0.999,
                        occluder: "Occluder | None" = None, margin: float = 1.0,
-                       need: np.ndarray | None = None) -> np.ndarray:
+                       need: np.ndarray | None = None, hidden_out: np.ndarray | None = None) -> np.ndarray:
     """Pixel label in frame t of one future frame's points already moved into frame t
     (``points_t``): its ``triangles`` whose corners are all ``visible`` and in front of the
     camera, rasterized, unknown above its farthest sure row.  ``occluder``: frame t's scan
     (:class:`Occluder`); a labelled pixel is then unknown where it is hidden (nearer by
     ``margin``), its range interpolated like the label (a triangle can span an obstacle
     its corners do not see).  ``need`` (H, W) bool: the pixels the caller will use (others
-    are left unknown, unchecked).  (H, W) float32, NaN unknown."""
+    are left unknown, unchecked).  ``hidden_out`` (H, W) bool, if given, is set where a
+    pixel was found hidden.  (H, W) float32, NaN unknown."""
     H, W = shape
     uv = project(points_t, K, extrinsics)
     ok = np.asarray(visible, bool) & np.isfinite(uv[:, 0]) & np.isfinite(values)
@@ -271,6 +272,8 @@ def future_pixel_label(points_t: np.ndarray, values: np.ndarray, triangles: np.n
         puv = np.stack([px % W, px // W], 1).astype(float)
         hidden = occluder(puv, rng.reshape(-1)[px], margin)
         label.reshape(-1)[px[hidden]] = np.nan
+        if hidden_out is not None:
+            hidden_out.reshape(-1)[px[hidden]] = True
     return beyond_range_cut(label, sure)
 
 
@@ -327,6 +330,7 @@ def accumulate_frame(frame, traj, own_pixel: np.ndarray | None, future: list[Sca
     if not traj.empty:
         ref.append(np.stack([np.hypot(traj.center[:, 0], traj.center[:, 1]), traj.center[:, 2]], 1))
     out = own_pixel if own_pixel is not None else np.full(shape, np.nan, np.float32)
+    hidden = np.zeros(shape, dtype=bool)  # pixels found hidden stay so for farther frames
     used = False
     gnss_t = np.asarray(g2l, float)[:2, 3]
     for k, f in enumerate(future):
@@ -347,17 +351,22 @@ def accumulate_frame(frame, traj, own_pixel: np.ndarray | None, future: list[Sca
         cen[:, 2] += a + b * np.hypot(f.centres[:, 0], f.centres[:, 1])
         ref.append(np.stack([np.hypot(cen[:, 0], cen[:, 1]), cen[:, 2]], 1))
         uv = project(pts, K, ext)
-        # points far outside the image are only corners of triangles that reach into it
-        inside = np.flatnonzero((uv[:, 0] > -0.5 * W) & (uv[:, 0] < 1.5 * W) & (uv[:, 1] > -0.5 * H)
-                                & (uv[:, 1] < 1.5 * H))
+        need = None if cfg.accumulate_fusion == "confidence" else np.isnan(out) & ~hidden
+        # points are tested where a label is needed; elsewhere (and far outside the image)
+        # they are only corners of triangles reaching in, whose pixels are tested one by one
+        c = np.round(np.nan_to_num(uv, nan=-1e6)).astype(np.int64)
+        in_img = (c[:, 0] >= 0) & (c[:, 0] < W) & (c[:, 1] >= 0) & (c[:, 1] < H)
+        test = in_img.copy()
+        if need is not None:
+            test[in_img] = need[c[in_img, 1], c[in_img, 0]]
+        test = np.flatnonzero(test)
         visible = np.ones(len(pts), dtype=bool)
-        visible[inside] = ~occluder(uv[inside], np.hypot(pts[inside, 0], pts[inside, 1]), margin)
+        visible[test] = ~occluder(uv[test], np.hypot(pts[test, 0], pts[test, 1]), margin)
         tri = f.triangles if f.triangles is not None else gap_triangles(
             ring_ladder_triangles(np.stack([-np.arctan2(f.points[:, 1], f.points[:, 0]),
                                             np.zeros(len(f.points))], 1), f.ring), f.points, cfg.accumulate_max_gap)
-        need = None if cfg.accumulate_fusion == "confidence" else np.isnan(out)
         label = future_pixel_label(pts, f.values, tri, visible, K, ext, shape,
-                                   occluder=occluder, margin=margin, need=need)
+                                   occluder=occluder, margin=margin, need=need, hidden_out=hidden)
         out = fuse_accumulated(out, [label], cfg.accumulate_fusion)
         used = True
         entry.update(kept=int((visible & np.isfinite(uv[:, 0])).sum()), occluded=int((~visible).sum()), labelled=int(np.isfinite(label).sum()),
