@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .geometry import latlon_to_utm
-from .lidar import beyond_range_cut, rasterize_triangles, ring_ladder_triangles
+from .lidar import rasterize_triangles, ring_ladder_triangles
 from .trajectory import project
 
 __all__ = [
@@ -244,7 +244,8 @@ def future_pixel_label(points_t: np.ndarray, values: np.ndarray, triangles: np.n
                        visible: np.ndarray, K: np.ndarray, extrinsics: np.ndarray,
                        shape: tuple[int, int], sure: float = 0.999,
                        occluder: "Occluder | None" = None, margin: float = 1.0,
-                       need: np.ndarray | None = None, hidden_out: np.ndarray | None = None) -> np.ndarray:
+                       need: np.ndarray | None = None, hidden_out: np.ndarray | None = None,
+                       window: bool = False):
     """Pixel label in frame t of one future frame's points already moved into frame t
     (``points_t``): its ``triangles`` whose corners are all ``visible`` and in front of the
     camera, rasterized, unknown above its farthest sure row.  ``occluder``: frame t's scan
@@ -252,7 +253,8 @@ def future_pixel_label(points_t: np.ndarray, values: np.ndarray, triangles: np.n
     ``margin``), its range interpolated like the label (a triangle can span an obstacle
     its corners do not see).  ``need`` (H, W) bool: the pixels the caller will use (others
     are left unknown, unchecked).  ``hidden_out`` (H, W) bool, if given, is set where a
-    pixel was found hidden.  (H, W) float32, NaN unknown."""
+    pixel was found hidden.  Returns (H, W) float32, NaN unknown; with ``window`` only the
+    rows its triangles cover, as (label (h, W), first row)."""
     H, W = shape
     uv = project(points_t, K, extrinsics)
     ok = np.asarray(visible, bool) & np.isfinite(uv[:, 0]) & np.isfinite(values)
@@ -263,18 +265,34 @@ def future_pixel_label(points_t: np.ndarray, values: np.ndarray, triangles: np.n
         out_img = (c[:, 0] < 0) | (c[:, 0] >= W) | (c[:, 1] < 0) | (c[:, 1] >= H)
         wanted = out_img | need[np.clip(c[:, 1], 0, H - 1), np.clip(c[:, 0], 0, W - 1)]
         tri = tri[wanted[tri].any(axis=1)]
-    label = rasterize_triangles(uv, np.asarray(values, float), tri, shape)
+    r0, r1 = 0, 0  # the rows the triangles cover: image-sized work only there
+    if len(tri):
+        v = uv[tri.reshape(-1), 1]
+        r0 = int(np.clip(np.floor(v.min()), 0, H))
+        r1 = int(np.clip(np.ceil(v.max()) + 1, r0, H))
+    wuv = uv - np.array([0.0, r0])
+    wshape = (r1 - r0, W)
+    if r1 > r0:
+        label = rasterize_triangles(wuv, np.asarray(values, float), tri, wshape)
+    else:
+        label = np.full(wshape, np.nan, np.float32)
     if need is not None:
-        label[~need] = np.nan
-    if occluder is not None:
-        rng = rasterize_triangles(uv, np.hypot(points_t[:, 0], points_t[:, 1]), tri, shape)
+        label[~need[r0:r1]] = np.nan
+    if occluder is not None and r1 > r0:
+        rng = rasterize_triangles(wuv, np.hypot(points_t[:, 0], points_t[:, 1]), tri, wshape)
         px = np.flatnonzero(np.isfinite(label.reshape(-1)) & np.isfinite(rng.reshape(-1)))
-        puv = np.stack([px % W, px // W], 1).astype(float)
+        puv = np.stack([px % W, px // W + r0], 1).astype(float)
         hidden = occluder(puv, rng.reshape(-1)[px], margin)
         label.reshape(-1)[px[hidden]] = np.nan
         if hidden_out is not None:
-            hidden_out.reshape(-1)[px[hidden]] = True
-    return beyond_range_cut(label, sure)
+            hidden_out[r0:r1].reshape(-1)[px[hidden]] = True
+    rows = np.flatnonzero((label >= sure).any(axis=1))  # beyond_range_cut, in the window
+    label[: rows[0] if len(rows) else len(label)] = np.nan
+    if window:
+        return label, r0
+    full = np.full(shape, np.nan, np.float32)
+    full[r0:r1] = label
+    return full
 
 
 # --------------------------------------------------------------------------------------
@@ -295,12 +313,17 @@ def fuse_accumulated(own: np.ndarray | None, future: list[np.ndarray], mode: str
         a = np.asarray(a, np.float32)
         if a.shape != out.shape:
             raise ValueError(f"future label: shape {a.shape} differs from the frame's {out.shape}")
-        known = np.isfinite(a)
-        take = known & np.isnan(out)
-        if mode == "confidence":
-            take |= known & (np.abs(2 * a - 1) > np.abs(2 * np.nan_to_num(out, nan=0.5) - 1))
-        out[take] = a[take]
+        _fill(out, a, mode)
     return out
+
+
+def _fill(out: np.ndarray, a: np.ndarray, mode: str) -> None:
+    """In place: ``out`` takes ``a`` where it is unknown (or, "confidence", less sure)."""
+    known = np.isfinite(a)
+    take = known & np.isnan(out)
+    if mode == "confidence":
+        take |= known & (np.abs(2 * a - 1) > np.abs(2 * np.nan_to_num(out, nan=0.5) - 1))
+    out[take] = a[take]
 
 
 # --------------------------------------------------------------------------------------
@@ -315,6 +338,8 @@ def accumulate_frame(frame, traj, own_pixel: np.ndarray | None, future: list[Sca
     accumulate_occlusion_pixels and accumulate_max_gap.  ``info`` (a dict) receives per
     future frame its vertical fit and how many points it kept.
     """
+    if cfg.accumulate_fusion not in ("unknown", "confidence"):
+        raise ValueError(f"accumulate_fusion: must be 'unknown' or 'confidence', got {cfg.accumulate_fusion!r}")
     shape = (frame.height, frame.width)
     K, ext, g2l = frame.calib.K, frame.calib.extrinsics, frame.calib.gnss2lidar
     pose_t = np.array([frame.poses.lat[0], frame.poses.lon[0], frame.poses.azimuth[0]], float)
@@ -329,7 +354,8 @@ def accumulate_frame(frame, traj, own_pixel: np.ndarray | None, future: list[Sca
     ref = [np.array([[np.hypot(oc[0], oc[1]), oc[2]]])]
     if not traj.empty:
         ref.append(np.stack([np.hypot(traj.center[:, 0], traj.center[:, 1]), traj.center[:, 2]], 1))
-    out = own_pixel if own_pixel is not None else np.full(shape, np.nan, np.float32)
+    out = (np.array(own_pixel, np.float32, copy=True) if own_pixel is not None
+           else np.full(shape, np.nan, np.float32))
     hidden = np.zeros(shape, dtype=bool)  # pixels found hidden stay so for farther frames
     used = False
     gnss_t = np.asarray(g2l, float)[:2, 3]
@@ -365,10 +391,11 @@ def accumulate_frame(frame, traj, own_pixel: np.ndarray | None, future: list[Sca
         tri = f.triangles if f.triangles is not None else gap_triangles(
             ring_ladder_triangles(np.stack([-np.arctan2(f.points[:, 1], f.points[:, 0]),
                                             np.zeros(len(f.points))], 1), f.ring), f.points, cfg.accumulate_max_gap)
-        label = future_pixel_label(pts, f.values, tri, visible, K, ext, shape,
-                                   occluder=occluder, margin=margin, need=need, hidden_out=hidden)
-        out = fuse_accumulated(out, [label], cfg.accumulate_fusion)
+        label, r0 = future_pixel_label(pts, f.values, tri, visible, K, ext, shape, occluder=occluder,
+                                       margin=margin, need=need, hidden_out=hidden, window=True)
+        _fill(out[r0:r0 + len(label)], label, cfg.accumulate_fusion)
         used = True
         entry.update(kept=int((visible & np.isfinite(uv[:, 0])).sum()), occluded=int((~visible).sum()), labelled=int(np.isfinite(label).sum()),
+                     rows=(r0, r0 + len(label)),
                      dz=a, slope=b, n_fit=n_fit)
     return out if used or own_pixel is None else own_pixel
