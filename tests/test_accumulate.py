@@ -16,7 +16,7 @@ from roadtrace.labeler.pipeline import Autolabeler
 from roadtrace.labeler.trajectory import polygon_mask
 
 from scans import (
-    GNSS2LIDAR, GROUND_Z, ROAD_HALF_WIDTH, Box, banks, calibration, cast, make_frame, poses_at,
+    GNSS2LIDAR, GROUND_Z, ROAD_HALF_WIDTH, Box, banks, cast, make_frame, poses_at,
     straight_poses,
 )
 
