@@ -74,6 +74,26 @@ class LabelerConfig:
     camera_negative_threshold: float = 0.2  # l_lidar <= this: a negative patch
     camera_negative_top_rows: float = 0.15  # share of the patch rows, from the top, negative
     camera_ridge: float = 0.01  # ridge penalty, relative to the mean feature variance
+    # --- beyond the paper (README "Beyond the paper"); defaults = off = the method --------
+    # Accumulated lidar labels (labeler.accumulate): the lidar labels of the next
+    # accumulate_frames frames, moved into this frame with the poses, fill this frame's lidar
+    # label where it is unknown ("unknown") or also where they are more sure ("confidence").
+    accumulate_frames: int = 0  # k; 0 = off
+    accumulate_max_distance: float = 100.0  # m of look-ahead: farther future frames are skipped
+    accumulate_fusion: str = "unknown"  # "unknown" | "confidence"
+    accumulate_occlusion_margin: float = 1.0  # m: a point of this scan nearer by this occludes
+    accumulate_occlusion_pixels: float = 4.0  # px window of that rule (the trajectory's 10 px
+    # hides a road edge behind the bank beside it)
+    accumulate_max_gap: float = 2.0  # m: triangles whose shortest edge is longer are dropped
+    # A second road segment (labeler.segments): beyond a raised barrier, a flat run of a ring
+    # at road height restarts the gradient label.
+    second_segment: bool = False
+    segment_height_tolerance: float = 0.1  # m, |z - z_centre| of the run's points
+    segment_min_barrier: float = 0.2  # m, the barrier rises at least this above the centre
+    segment_max_barrier_width: float = 6.0  # m, from the first segment's end to the run
+    segment_min_width: float = 2.5  # m, planar length of the run
+    segment_max_width: float = 12.0  # m, longer runs are open ground, not a carriageway
+    segment_min_rings: int = 3  # consecutive kept rings with overlapping runs
     # --- 12. fusion --------------------------------------------------------------------------
     fusion_mode: str = "mean"  # "mean" (paper) | "confidence" (lidar weighs |2 l - 1|)
     # --- 13. dense CRF -----------------------------------------------------------------------
@@ -121,13 +141,16 @@ _POSITIVE = {
     "trajectory_length", "lidar_fov", "max_pcd2gnss_distance", "track_width",
     "max_center2wheel_distance", "height_label_std", "max_radial_dist",
     "gradient_label_std", "camera_label_std", "crf_gaussian_sxy", "crf_bilateral_sxy",
-    "crf_bilateral_srgb", "features_batch_size",
+    "crf_bilateral_srgb", "features_batch_size", "accumulate_max_distance",
+    "accumulate_max_gap", "segment_min_width", "segment_max_width", "segment_height_tolerance",
 }
 _UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold"}
 _NON_NEGATIVE = {
     "height_filter_threshold", "distance_filter_threshold", "occlusion_filter_pixel_threshold",
     "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",
-    "crop_start", "camera_ridge", "min_trajectory_length",
+    "crop_start", "camera_ridge", "min_trajectory_length", "accumulate_frames",
+    "accumulate_occlusion_margin", "accumulate_occlusion_pixels",
+    "segment_min_barrier", "segment_max_barrier_width", "segment_min_rings",
 }
 # The choices of the string settings, listed once: the modules that act on them import them.
 OCCLUSION_POLICIES = ("stop", "discard")  # trajectory
@@ -137,6 +160,7 @@ CAMERA_SCORINGS = ("discriminant",) + PROTOTYPE_SCORINGS  # camera.label
 NEGATIVE_SOURCES = ("lidar+top", "lidar", "top")  # camera.discriminant
 FEATURE_NORMALIZATIONS = ("tf", "imagenet")  # camera.efficientnet
 FUSION_MODES = ("mean", "confidence")  # fusion
+ACCUMULATE_FUSIONS = ("unknown", "confidence")  # accumulate
 STAGE_NAMES = ("stem", "stage1", "stage2", "stage3", "stage4", "stage5", "stage6", "stage7",
                "head")  # camera.efficientnet: the stages features_layers may name
 _CHOICES = {
@@ -146,6 +170,7 @@ _CHOICES = {
     "camera_negatives": NEGATIVE_SOURCES,
     "features_normalization": FEATURE_NORMALIZATIONS,
     "fusion_mode": FUSION_MODES,
+    "accumulate_fusion": ACCUMULATE_FUSIONS,
 }
 FEATURE_STRIDES = (2, 4, 8, 16, 32)
 
@@ -176,6 +201,10 @@ def _validate(cfg: LabelerConfig) -> None:
         raise ConfigError(f"scan_max_range: must be > 0 or null, got {cfg.scan_max_range}")
     if cfg.image_stream is not None and not re.fullmatch(r"image_\d\d", cfg.image_stream):
         raise ConfigError(f"image_stream: expected a camera folder like image_02, got {cfg.image_stream!r}")
+    if cfg.segment_max_width < cfg.segment_min_width:
+        raise ConfigError(
+            f"segment_max_width: must be >= segment_min_width ({cfg.segment_min_width}), "
+            f"got {cfg.segment_max_width}")
     if not 0 < cfg.crf_scale <= 1:
         raise ConfigError(f"crf_scale: must be in (0, 1], got {cfg.crf_scale}")
     if cfg.lidar_fov > 360:

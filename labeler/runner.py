@@ -152,14 +152,14 @@ def _label_indices(labeler, seq, out: Path, indices: list[int], bar=None) -> lis
             labeler.reset()
             labeler.warm_up(seq, i)
         t0 = time.perf_counter()
-        frame = seq[i]
+        frame = labeler.frame_at(seq, i)  # cached when accumulating: label_at reuses it
         cfg = labeler.config
         length = future_path_length(frame.poses.lat, frame.poses.lon, cfg.trajectory_length)
         if length < cfg.min_trajectory_length:  # a real drive ends: say so, never extrapolate
             stats.append({"frame": frame.name, "trajectory_m": round(length, 2), "skipped": (
                 f"future path {length:.1f} m < min_trajectory_length {cfg.min_trajectory_length:g} m")})
         else:
-            labels = labeler.label(frame)
+            labels = labeler.label_at(seq, i, frame)  # reads frames past i when accumulating
             write_frame(out, frame, labels)
             stats.append({"frame": frame.name, "seconds": time.perf_counter() - t0,
                           "trajectory_m": round(length, 2),
