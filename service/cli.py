@@ -104,6 +104,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"roadtrace serve {args.service}: {e}", file=sys.stderr)
         return 2
     scheme = "TLS" if cfg.tls else "plaintext"
-    print(f"roadtrace serve {args.service}: listening on {running.target} ({scheme}; "
+    print(f"roadtrace serve {args.service}: listening on {running.address} ({scheme}; "
           f"{', '.join(running.services)})", flush=True)
     return serve_until_signal(running, cfg.grace_s)

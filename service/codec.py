@@ -7,9 +7,14 @@ message objects by field name only, so it imports no generated code.
 """
 from __future__ import annotations
 
+import os
 import struct
 
-import cv2
+# OpenCV's own cap on what its decoders allocate, read at the first decode: a second line
+# behind the header check (a file whose header lies).  An operator's setting is kept.
+DECODER_MAX_PIXELS = int(os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(2**26)))
+
+import cv2  # noqa: E402
 import grpc
 import numpy as np
 
@@ -40,28 +45,40 @@ class TooLarge(InputError):
 
 # --------------------------------------------------------------------------- images in
 def encoded_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from a PNG or JPEG header without decoding; None if not found."""
+    """(width, height) from a PNG or JPEG header without decoding; None if not found.
+
+    JPEG: walks the markers as libjpeg does, skipping stray bytes between segments (a
+    decoder accepts them, so the header check must too) up to the first frame header.
+    """
     if data[:8] == _PNG_MAGIC and len(data) >= 24 and data[12:16] == b"IHDR":
         w, h = struct.unpack(">II", data[16:24])
         return int(w), int(h)
     if data[:2] == b"\xff\xd8":
         i, n = 2, len(data)
         while i + 4 <= n:
-            if data[i] != 0xFF:
-                return None
+            if data[i] != 0xFF:  # garbage before a marker: libjpeg skips to the next 0xFF
+                j = data.find(b"\xff", i)
+                if j < 0:
+                    return None
+                i = j
+                continue
             marker = data[i + 1]
             if marker == 0xFF:  # fill byte
                 i += 1
                 continue
-            if marker in (0x01, 0xD8) or 0xD0 <= marker <= 0xD7:
+            if marker in (0x00, 0x01, 0xD8) or 0xD0 <= marker <= 0xD7:
                 i += 2
                 continue
-            if marker in _JPEG_SOF and i + 9 <= n:
+            if marker in _JPEG_SOF:
+                if i + 9 > n:
+                    return None
                 h, w = struct.unpack(">HH", data[i + 5 : i + 9])
                 return int(w), int(h)
-            if marker == 0xDA:  # start of scan before any frame header
+            if marker in (0xDA, 0xD9):  # scan or end of image before any frame header
                 return None
             (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+            if length < 2:
+                return None
             i += 2 + length
     return None
 
@@ -71,26 +88,47 @@ def _check_pixels(field: str, w: int, h: int, max_pixels: int) -> None:
         raise TooLarge(field, f"{w}x{h} = {w * h} pixels exceeds max_image_pixels = {max_pixels}")
 
 
-def decode_image(msg, field: str = "image", max_pixels: int = 4096 * 4096) -> np.ndarray:
-    """An ``Image`` message -> (H, W, 3) uint8 RGB."""
+def image_size(msg, field: str = "image", max_pixels: int = 4096 * 4096) -> tuple[int, int]:
+    """(width, height) of an ``Image`` message from its header / fields, before any decoding."""
     kind = msg.WhichOneof("source") if msg is not None else None
     if kind is None:
         raise InputError(field, "missing (set encoded or raw)")
     if kind == "encoded":
-        return _decode_encoded(bytes(msg.encoded), f"{field}.encoded", max_pixels)
+        return _encoded_size(msg.encoded, f"{field}.encoded", max_pixels)
+    raw, field = msg.raw, f"{field}.raw"
+    h, w = int(raw.height), int(raw.width)
+    if h == 0 or w == 0:
+        raise InputError(f"{field}.height" if h == 0 else f"{field}.width", "must be > 0")
+    _check_pixels(field, w, h, max_pixels)
+    return w, h
+
+
+def decode_image(msg, field: str = "image", max_pixels: int = 4096 * 4096) -> np.ndarray:
+    """An ``Image`` message -> (H, W, 3) uint8 RGB (a raw RGB8 image: a view of the message bytes)."""
+    kind = msg.WhichOneof("source") if msg is not None else None
+    if kind is None:
+        raise InputError(field, "missing (set encoded or raw)")
+    if kind == "encoded":
+        return _decode_encoded(msg.encoded, f"{field}.encoded", max_pixels)
     return _decode_raw(msg.raw, f"{field}.raw", max_pixels)
 
 
-def _decode_encoded(data: bytes, field: str, max_pixels: int) -> np.ndarray:
+def _encoded_size(data: bytes, field: str, max_pixels: int) -> tuple[int, int]:
     if not data:
         raise InputError(field, "empty")
     if not (data[:8] == _PNG_MAGIC or data[:2] == b"\xff\xd8"):
         raise InputError(field, "not a JPEG or PNG image")
     size = encoded_size(data)
-    if size is not None:
-        if 0 in size:
-            raise InputError(field, f"image header gives size {size[0]}x{size[1]}")
-        _check_pixels(field, *size, max_pixels)
+    if size is None:  # never decode what the header check could not size
+        raise InputError(field, "not a valid JPEG or PNG: the image size cannot be read from its header")
+    if 0 in size:
+        raise InputError(field, f"image header gives size {size[0]}x{size[1]}")
+    _check_pixels(field, *size, max_pixels)
+    return size
+
+
+def _decode_encoded(data: bytes, field: str, max_pixels: int) -> np.ndarray:
+    _encoded_size(data, field, max_pixels)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(field, f"cannot decode the image ({len(data)} bytes)")
@@ -115,7 +153,33 @@ def _decode_raw(raw, field: str, max_pixels: int) -> np.ndarray:
         return np.ascontiguousarray(arr[:, :, ::-1])
     if raw.format == PIXEL_FORMAT_GRAY8:
         return np.repeat(arr, 3, axis=2)
-    return arr.copy()  # writable, independent of the message buffer
+    return arr  # read-only view of the message bytes: no copy of an image that is only read
+
+
+def answer_bytes(h: int, w: int, encoding: int, probability: bool, n: int = 1) -> int:
+    """An upper bound on the bytes a mask (and probability) of n (h, w) images take on the wire.
+
+    Raw: 1 byte per mask pixel, 4 per probability pixel.  PNG: stored (incompressible)
+    deflate of 8-bit rows, h * (w + 1) plus block and chunk overhead.
+    """
+    px = h * w
+    if encoding == MASK_ENCODING_RAW:
+        per = px * (5 if probability else 1)
+    else:
+        png = h * (w + 1) + 5 * (h * (w + 1) // 16384 + 1) + 256
+        per = png * (2 if probability else 1)
+    return n * (per + 64)
+
+
+def check_answer_size(field: str, h: int, w: int, encoding: int, probability: bool, limit: int,
+                      n: int = 1) -> None:
+    """TooLarge before any work when the answer could not be sent under ``limit`` bytes."""
+    need = answer_bytes(h, w, encoding, probability, n)
+    if need > limit:
+        what = "mask and probability" if probability else "mask"
+        raise TooLarge(field, f"the {what} of a {w}x{h} image take up to {need} bytes, over "
+                              f"max_message_bytes = {limit}: send a smaller image, ask for PNG "
+                              f"or no probability")
 
 
 def raw_image_fields(rgb: np.ndarray) -> dict:
@@ -178,22 +242,27 @@ def _png(img: np.ndarray) -> bytes:
 
 def fill_mask(msg, mask: np.ndarray, encoding: int) -> None:
     """Write an (H, W) bool/0-1 mask into a Mask message."""
-    m = np.asarray(mask).astype(bool)
+    m = np.asarray(mask)
+    if m.dtype != np.bool_:
+        m = m.astype(bool)
     msg.height, msg.width = m.shape
     msg.encoding = encoding
+    u8 = m.view(np.uint8)  # 0 / 1, no copy
     if encoding == MASK_ENCODING_RAW:
-        msg.data = m.astype(np.uint8).tobytes()
+        msg.data = u8.tobytes()
     else:
-        msg.data = _png(m.astype(np.uint8) * 255)
+        msg.data = _png(u8 * np.uint8(255))
 
 
 def fill_soft(msg, soft: np.ndarray, encoding: int) -> None:
     """Write an (H, W) map in [0, 1] into a SoftMap message (NaN sent as 0)."""
-    s = np.nan_to_num(np.asarray(soft, dtype=np.float32), nan=0.0).clip(0.0, 1.0)
+    s = np.asarray(soft, dtype="<f4")
+    if not (s.min(initial=0.0) >= 0.0 and s.max(initial=0.0) <= 1.0):  # NaN fails both
+        s = np.nan_to_num(s, nan=0.0).clip(0.0, 1.0)
     msg.height, msg.width = s.shape
     msg.encoding = encoding
     if encoding == MASK_ENCODING_RAW:
-        msg.data = s.astype("<f4").tobytes()
+        msg.data = s.tobytes()
     else:
         msg.data = _png(soft_to_u8(s))
 

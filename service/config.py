@@ -12,6 +12,42 @@ SERVER_KEYS = ("features", "features_checkpoint", "features_device", "features_b
                "features_layers", "features_stride", "features_normalization")
 TOKEN_ENV = "ROADTRACE_TOKEN"
 MiB = 1024 * 1024
+MAX_ID_CHARS = 256  # request ids (echoed back) longer than this are refused
+
+# Server-side maxima of the labeler params a call may set (roadtrace.v1.Autolabel params):
+# beyond them a call is refused with INVALID_ARGUMENT naming the field and the maximum.  They
+# bound the work one frame can ask for (CRF iterations, grid sizes, distances that grow the
+# point sets); the paper's defaults sit well inside.
+PARAM_MAXIMA: dict[str, float] = {
+    "trajectory_length": 1000.0,  # m
+    "lidar_fov": 360.0,  # degrees
+    "height_filter_threshold": 100.0,  # m
+    "distance_filter_threshold": 100.0,  # m
+    "max_pcd2gnss_distance": 100.0,  # m
+    "track_width": 10.0,  # m
+    "max_center2wheel_distance": 100.0,  # m
+    "occlusion_filter_pixel_threshold": 10000.0,  # px
+    "occlusion_range_margin": 1000.0,  # m
+    "height_label_std": 100.0,  # m
+    "max_radial_dist": 500.0,  # m
+    "gradient_label_std": 100.0,  # m
+    "min_refrence_feats": 1_000_000,  # patches
+    "camera_label_std": 100.0,
+    "camera_positive_threshold": 1.0,
+    "camera_negative_threshold": 1.0,
+    "camera_negative_top_rows": 1.0,
+    "camera_ridge": 1e6,
+    "crf_iterations": 100,  # the paper uses 10; pydensecrf cannot be interrupted mid-run
+    "crf_gaussian_sxy": 1000.0,  # px
+    "crf_gaussian_compat": 1000.0,
+    "crf_bilateral_sxy": 1000.0,  # px
+    "crf_bilateral_srgb": 1000.0,
+    "crf_bilateral_compat": 1000.0,
+    "crf_scale": 1.0,
+    "crop_start": 100_000,  # rows
+    "crop_end": 100_000,  # rows
+}
+PARAM_VECTOR_MAX_ABS = 100.0  # m, each coordinate of center_scan_loc / l_wheel_scan_loc / r_wheel_scan_loc
 
 
 class ConfigError(ValueError):
@@ -24,6 +60,9 @@ class ServiceConfig:
     host: str = "127.0.0.1"  # bind address; 0.0.0.0 / :: only when asked for
     port: int = 50051  # 0 = an ephemeral port (the server reports which)
     workers: int = 8  # gRPC worker threads (a stream holds one for its duration)
+    max_streams: int | None = None  # open streams at once (None: workers // 2); always < workers,
+    #   so unary calls and health keep a thread whatever the streams do
+    stream_idle_s: float = 30.0  # a stream with no request received and no answer taken this long is ended
     max_concurrent_rpcs: int | None = 64  # beyond this, calls get RESOURCE_EXHAUSTED
     max_message_bytes: int = 64 * MiB  # send and receive limit per message
     grace_s: float = 10.0  # on SIGTERM / stop(): how long in-flight calls may finish
@@ -48,6 +87,14 @@ class ServiceConfig:
     features: str | None = None  # camera backbone (labeler registry name) overriding params
     components: tuple[str, ...] = AUTOLABEL_COMPONENTS
     crf: bool = True  # False: threshold the fused label instead of the CRF (as `autolabel --no-crf`)
+    label_workers: int = 1  # worker processes labelling frames (each loads the backbone once)
+    min_scan_rings: int = 8  # a scan with fewer populated rings is refused (no trajectory to find)
+
+    @property
+    def streams(self) -> int:
+        """Streams allowed at once: leaves at least one worker thread to unary calls and health."""
+        want = self.max_streams if self.max_streams is not None else max(1, self.workers // 2)
+        return min(want, self.workers - 1)
 
     def __post_init__(self):
         for name in ("providers", "components"):
@@ -96,6 +143,16 @@ def _validate(cfg: ServiceConfig) -> None:
     _int(cfg, "max_batch_frames", 1)
     _int(cfg, "max_batch_images", 1)
     _int(cfg, "threads", 0, 1024)
+    _int(cfg, "max_streams", 1, optional=True)
+    _int(cfg, "label_workers", 1, 64)
+    _int(cfg, "min_scan_rings", 1, 1024)
+    if cfg.max_streams is not None and cfg.max_streams >= cfg.workers:
+        raise ConfigError(f"max_streams: must be < workers = {cfg.workers} (a thread stays free for "
+                          f"unary calls and health), got {cfg.max_streams}")
+    if isinstance(cfg.stream_idle_s, bool) or not isinstance(cfg.stream_idle_s, (int, float)) or not (
+        math.isfinite(cfg.stream_idle_s) and cfg.stream_idle_s > 0
+    ):
+        raise ConfigError(f"stream_idle_s: must be a finite number > 0, got {cfg.stream_idle_s!r}")
     if isinstance(cfg.grace_s, bool) or not isinstance(cfg.grace_s, (int, float)) or not (
         math.isfinite(cfg.grace_s) and cfg.grace_s >= 0
     ):

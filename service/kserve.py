@@ -19,7 +19,7 @@ from . import protos
 from .codec import InputError, TooLarge
 from .config import ServiceConfig
 from .model import Segmenter
-from .rpc import Stats, abort_input, check_deadline
+from .rpc import Stats, StreamLimiter, abort_input, check_deadline, check_id
 
 SERVICE_NAME = "inference.GRPCInferenceService"
 VERSION = "1"
@@ -49,7 +49,8 @@ class KServeServicer:
         self.name = self.config.kserve_model_name
         self.ready = ready
         self.m = protos.kserve_messages()
-        self.stats = Stats("infers", "rejected")
+        self.stats = Stats("infers", "rejected", "streams")
+        self.streams = StreamLimiter(self.config.streams, self.config.stream_idle_s)  # the server's replaces it
 
     # ------------------------------------------------------------------------ health, metadata
     def ServerLive(self, request, context):
@@ -146,21 +147,31 @@ class KServeServicer:
         return arr.astype(np.uint8).reshape(shape)
 
     def _infer(self, req, context):
+        check_id(req.id)
         batch = self._decode(req)
         wanted = [o.name for o in req.outputs] or list(_OUTPUT_TYPES)
         for i, name in enumerate(wanted):
             if name not in _OUTPUT_TYPES:
                 raise InputError(f"outputs[{i}].name", f"unknown output {name!r} (outputs: probability, mask)")
+        n, h, w = batch.shape[:3]
+        out_bytes = sum(n * h * w * (4 if name == "probability" else 1) for name in wanted) + 256 * len(wanted)
+        if out_bytes > self.config.max_message_bytes:
+            raise TooLarge("outputs", f"{', '.join(wanted)} of {n}x{h}x{w} take {out_bytes} bytes, over "
+                                      f"max_message_bytes = {self.config.max_message_bytes}")
         check_deadline(context, "running the model")
-        probs, masks, _ = self.model.segment(list(batch))
+        probs, masks, _ = self.model.segment(list(batch), probability="probability" in wanted)
         self.stats.add("infers")
-        tensors = {"probability": np.stack(probs).astype("<f4"), "mask": np.stack(masks).astype(np.uint8)}
         OT = self.m.ModelInferResponse.InferOutputTensor
         resp = self.m.ModelInferResponse(model_name=self.name, model_version=VERSION, id=req.id)
         for name in wanted:
-            a = tensors[name]
+            if name == "probability":
+                a = probs[0][None] if n == 1 else np.stack(probs)
+                data = a.astype("<f4", copy=False).tobytes()
+            else:
+                a = masks[0][None] if n == 1 else np.stack(masks)
+                data = a.view(np.uint8).tobytes()
             resp.outputs.append(OT(name=name, datatype=_OUTPUT_TYPES[name], shape=list(a.shape)))
-            resp.raw_output_contents.append(a.tobytes())
+            resp.raw_output_contents.append(data)
         return resp
 
     def ModelInfer(self, request, context):
@@ -171,14 +182,16 @@ class KServeServicer:
             abort_input(context, e)
 
     def ModelStreamInfer(self, request_iterator, context):
-        for req in request_iterator:
-            if not context.is_active():
-                return
-            try:
-                yield self.m.ModelStreamInferResponse(infer_response=self._infer(req, context))
-            except InputError as e:
-                self.stats.add("rejected")
-                yield self.m.ModelStreamInferResponse(error_message=str(e))
+        with self.streams.open(context, self.stats) as slot:
+            for req in slot.requests(request_iterator):
+                if not context.is_active():
+                    return
+                try:
+                    resp = self.m.ModelStreamInferResponse(infer_response=self._infer(req, context))
+                except InputError as e:
+                    self.stats.add("rejected")
+                    resp = self.m.ModelStreamInferResponse(error_message=str(e))
+                yield slot.out(resp)
 
 
 def add_to_server(servicer: KServeServicer, server: grpc.Server) -> str:

@@ -168,52 +168,72 @@ class Segmenter:
 
     def run(self, batch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, H, W, 3) uint8 RGB at the model's size -> probability (N, H, W) f32, mask (N, H, W) u8."""
+        prob, mask = self._run(batch, OUTPUTS)
+        return prob, mask
+
+    def _run(self, batch: np.ndarray, names: tuple[str, ...]) -> list[np.ndarray]:
         h, w = self.size
         if batch.ndim != 4 or batch.shape[1:] != (h, w, 3) or batch.dtype != np.uint8:
             raise ValueError(f"batch: expected (N, {h}, {w}, 3) uint8, got {batch.shape} {batch.dtype}")
         if self.meta.color_order == "BGR":
             batch = batch[..., ::-1]
-        batch = np.ascontiguousarray(batch)
+        batch = np.ascontiguousarray(batch)  # no copy for a contiguous RGB batch
+        names = list(names)
         if self.meta.input_shape[0] == -1 or len(batch) == self.meta.input_shape[0]:
-            prob, mask = self.session.run(list(OUTPUTS), {INPUT: batch})
+            outs = self.session.run(names, {INPUT: batch})
         else:  # a graph with a fixed batch size: one image at a time
-            outs = [self.session.run(list(OUTPUTS), {INPUT: batch[i : i + 1]}) for i in range(len(batch))]
-            prob = np.concatenate([o[0] for o in outs])
-            mask = np.concatenate([o[1] for o in outs])
+            parts = [self.session.run(names, {INPUT: batch[i : i + 1]}) for i in range(len(batch))]
+            outs = [np.concatenate([p[k] for p in parts]) for k in range(len(names))]
         n = len(batch)
         try:
-            return prob.reshape(n, h, w).astype(np.float32, copy=False), mask.reshape(n, h, w)
+            return [o.reshape(n, h, w).astype(np.float32 if nm == "probability" else o.dtype, copy=False)
+                    for nm, o in zip(names, outs)]
         except ValueError:
-            raise ModelError(
-                f"model outputs: expected [N, {h}, {w}], got probability {prob.shape} and mask {mask.shape}"
-            ) from None
+            shapes = ", ".join(f"{nm} {o.shape}" for nm, o in zip(names, outs))
+            raise ModelError(f"model outputs: expected [N, {h}, {w}], got {shapes}") from None
 
-    def segment(self, images: list[np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray], float]:
+    def segment(self, images: list[np.ndarray], probability: bool = True
+                ) -> tuple[list[np.ndarray | None], list[np.ndarray], float]:
         """RGB images of any size -> their probabilities and bool masks at their own sizes.
 
         An image of another size than the model's is resized in (area when shrinking,
         bilinear when growing); its probability is resized back bilinearly and thresholded at
         ``roadtrace.threshold``.  Returns (probabilities, masks, milliseconds in the model).
+        ``probability=False``: the probabilities are None where they were not needed (images
+        at the model's size then cost only the mask, a zero-copy bool view of the model's).
         """
         h, w = self.size
-        ins = []
+        ins, same = [], []
         for img in images:
             if img.shape[:2] == (h, w):
                 ins.append(img)
+                same.append(True)
             else:
                 shrink = img.shape[0] * img.shape[1] > h * w
                 ins.append(cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR))
+                same.append(False)
         batch = ins[0][None] if len(ins) == 1 else np.stack(ins)
+        need_prob = probability or not all(same)
         t0 = time.perf_counter()
-        prob, mask = self.run(batch)
+        if need_prob:
+            prob, mask = self._run(batch, OUTPUTS)
+        else:
+            (mask,) = self._run(batch, ("mask",))
+            prob = None
         ms = (time.perf_counter() - t0) * 1e3
         probs, masks = [], []
         for i, img in enumerate(images):
-            if img.shape[:2] == (h, w):
-                probs.append(prob[i])
-                masks.append(mask[i] != 0)
+            if same[i]:
+                probs.append(prob[i] if probability else None)
+                m = mask[i]
+                masks.append(m.view(np.bool_) if m.dtype == np.uint8 and _is_01(m) else m != 0)
             else:
                 p = cv2.resize(prob[i], (img.shape[1], img.shape[0]), interpolation=cv2.INTER_LINEAR)
-                probs.append(p)
+                probs.append(p if probability else None)
                 masks.append(p > self.meta.threshold)
         return probs, masks, ms
+
+
+def _is_01(m: np.ndarray) -> bool:
+    """Whether a uint8 mask holds only 0 and 1 (the contract), so it can be viewed as bool."""
+    return int(m.max(initial=0)) <= 1

@@ -34,9 +34,16 @@ class Running:
         self.health, self.services, self.servicers = health_servicer, services, servicers
         self._stopping = stopping
         self._stopped = threading.Event()
+        self.limiters: list = []
+
+    @property
+    def address(self) -> str:
+        """The address actually bound (0.0.0.0:PORT listens on every interface)."""
+        return _join(self.config.host, self.port)
 
     @property
     def target(self) -> str:
+        """An address a client on this host connects to."""
         host = self.config.host
         if host in ("0.0.0.0", "::", "[::]", ""):
             host = "127.0.0.1"
@@ -50,7 +57,19 @@ class Running:
         grace = self.config.grace_s if grace is None else grace
         self._stopping.set()
         self.health.enter_graceful_shutdown()
-        self.server.stop(grace).wait()
+        done = self.server.stop(grace)
+        if not done.wait(grace + 0.05 if grace else 0.05):
+            for s in self.servicers.values():  # end work that outlives the grace (worker processes)
+                close = getattr(s, "close", None)
+                if close is not None:
+                    close()
+            done.wait()
+        for s in self.servicers.values():
+            close = getattr(s, "close", None)
+            if close is not None:
+                close()
+        for lim in self.limiters:
+            lim.close()
         self._stopped.set()
 
     def wait(self, timeout: float | None = None) -> bool:
@@ -82,25 +101,16 @@ class TokenInterceptor(grpc.ServerInterceptor):
     def intercept_service(self, continuation, details):
         if details.method.startswith(self._open) or self._authorized(details):
             return continuation(details)
-        handler = continuation(details)
-        if handler is None:
-            return None
-        return _deny_like(handler)
+        # The same answer for every method, existing or not, before anything is parsed: an
+        # unauthenticated caller learns neither which methods exist nor how requests parse.
+        return _DENY
 
 
-def _deny_like(handler):
-    def deny(_request, context):
-        context.abort(grpc.StatusCode.UNAUTHENTICATED, "authorization: missing or wrong bearer token")
+def _deny(_request, context):
+    context.abort(grpc.StatusCode.UNAUTHENTICATED, "authorization: missing or wrong bearer token")
 
-    kinds = {
-        (False, False): grpc.unary_unary_rpc_method_handler,
-        (False, True): grpc.unary_stream_rpc_method_handler,
-        (True, False): grpc.stream_unary_rpc_method_handler,
-        (True, True): grpc.stream_stream_rpc_method_handler,
-    }
-    make = kinds[(handler.request_streaming, handler.response_streaming)]
-    return make(deny, request_deserializer=handler.request_deserializer,
-                response_serializer=handler.response_serializer)
+
+_DENY = grpc.stream_stream_rpc_method_handler(_deny)  # raw bytes in: nothing is deserialized
 
 
 # ---------------------------------------------------------------------------- reflection
@@ -134,6 +144,22 @@ def _read(path: str, field: str) -> bytes:
         raise ConfigError(f"{field}: cannot read {path} ({e.strerror})") from None
 
 
+def _join(host: str, port: int) -> str:
+    return f"[{host}]:{port}" if ":" in host and not host.startswith("[") else f"{host}:{port}"
+
+
+def is_loopback(host: str) -> bool:
+    import ipaddress
+
+    h = host.strip("[]")
+    if h == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(h).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to anything
+
+
 def start(config: ServiceConfig, register: list[Callable[[grpc.Server, threading.Event], tuple[str, object]]]) -> Running:
     """Build, bind and start a server; ``register`` callbacks add servicers, return (name, servicer)."""
     options = [
@@ -141,7 +167,10 @@ def start(config: ServiceConfig, register: list[Callable[[grpc.Server, threading
         ("grpc.max_receive_message_length", config.max_message_bytes),
         ("grpc.so_reuseport", 0),  # a taken port is an error, not a silently shared one
     ]
+    from .rpc import MalformedInterceptor, StreamLimiter
+
     interceptors = [TokenInterceptor(config.token)] if config.token else []
+    interceptors.append(MalformedInterceptor())
     creds = None
     if config.tls:
         creds = grpc.ssl_server_credentials([(_read(config.tls_key, "tls_key"), _read(config.tls_cert, "tls_cert"))])
@@ -150,11 +179,14 @@ def start(config: ServiceConfig, register: list[Callable[[grpc.Server, threading
         options=options, interceptors=interceptors, maximum_concurrent_rpcs=config.max_concurrent_rpcs,
     )
     stopping = threading.Event()
+    limiter = StreamLimiter(config.streams, config.stream_idle_s)  # shared by every service
     names, servicers = [], {}
     for reg in register:
         name, servicer = reg(server, stopping)
         names.append(name)
         servicers[name] = servicer
+        if hasattr(servicer, "streams"):
+            servicer.streams = limiter
     hs = health.HealthServicer(experimental_non_blocking=True)
     health_pb2_grpc.add_HealthServicer_to_server(hs, server)
     for name in ["", *names]:
@@ -174,8 +206,13 @@ def start(config: ServiceConfig, register: list[Callable[[grpc.Server, threading
     if port == 0:
         raise ConfigError(f"port: cannot bind {address}")
     server.start()
-    log.info("serving %s on %s (%s)", ", ".join(names), address, "TLS" if creds else "plaintext")
-    return Running(server, port, config, hs, served, servicers, stopping)
+    running = Running(server, port, config, hs, served, servicers, stopping)
+    running.limiters.append(limiter)
+    log.info("serving %s on %s (%s)", ", ".join(names), running.address, "TLS" if creds else "plaintext")
+    if not is_loopback(config.host) and not creds and not config.token:
+        log.warning("%s is reachable from other hosts with neither TLS nor a token: anyone who can "
+                    "reach it can call it (set --tls-cert/--tls-key and --token-file)", running.address)
+    return running
 
 
 def serve_segment(config: ServiceConfig, model=None, before_run: Callable[[], None] | None = None) -> Running:

@@ -48,7 +48,7 @@ def make_frames(n: int, seed: int = 0) -> list[Frame]:
     for i in range(n):
         img = rng.integers(0, 256, (IMG_H, IMG_W, 3), dtype=np.uint8)
         pts = rng.normal(size=(40, 3)) * [10, 5, 0.5] + [15, 0, -2]
-        scan = Scan(pts, np.arange(40) % 4, 4)
+        scan = Scan(pts, np.arange(40) % 16, 16)  # 16 populated rings (fewer is degenerate)
         frames.append(Frame(f"{i:06d}", img, scan, poses[i:], calib, origin))
     return frames
 
@@ -205,7 +205,7 @@ def test_client_cli_streams_a_native_sequence(fake, tmp_path, capsys):
 
     frames = make_frames(3, seed=4)
     src = tmp_path / "seq"
-    with SequenceWriter(src, "drive", frames[0].calib, frames[0].poses, n_rings=4,
+    with SequenceWriter(src, "drive", frames[0].calib, frames[0].poses, n_rings=16,
                         params={"track_width": 1.8}) as w:
         for i, f in enumerate(frames):
             w.add(f.name, f.image, f.scan, pose_id=i)
