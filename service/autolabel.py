@@ -1,7 +1,10 @@
 """roadtrace.v1.Autolabel: the labeler pipeline behind gRPC.
 
 One pipeline (``labeler.pipeline.Autolabeler``) per call, so the camera prototype memory is
-carried across the frames of a call and never leaks between calls.  The request is turned
+carried across the frames of a call and never leaks between calls.  The pipeline runs in a
+worker process (``service.worker``) that loads the camera backbone once at start and is ended
+at a call's deadline, on cancel and on shutdown; client-settable params are bounded by
+``config.PARAM_MAXIMA``.  The request is turned
 into ``labeler.frame`` objects (Calibration, PoseStream, Scan, OriginPoints.from_config);
 params go through ``labeler.config.from_mapping`` over the server's config.  A malformed frame
 fails that frame (its FrameResult.status and message); a malformed call-level part
@@ -12,6 +15,7 @@ from __future__ import annotations
 
 import importlib.util
 import logging
+import math
 import re
 import time
 from dataclasses import dataclass
@@ -26,9 +30,10 @@ from roadtrace.labeler.frame import Calibration, Frame, FrameError, OriginPoints
 
 from . import codec, protos
 from .codec import InputError, TooLarge
-from .config import SERVER_KEYS, ServiceConfig
+from .config import PARAM_MAXIMA, PARAM_VECTOR_MAX_ABS, SERVER_KEYS, ServiceConfig
 from .config import ConfigError as ServiceConfigError
-from .rpc import Stats, abort_input, check_deadline, enum_value
+from .rpc import Stats, StreamLimiter, abort_input, check_deadline, enum_value
+from .worker import PipelineFailed, PipelineRejected, RealFactory, make_pool
 
 pb = protos.load("autolabel_pb2")
 pb_grpc = protos.load("autolabel_pb2_grpc")
@@ -40,15 +45,41 @@ log = logging.getLogger(__name__)
 Factory = Callable[[LabelerConfig], Any]  # config -> an object with .label(frame) -> FrameLabels
 
 
-def pipeline_factory(components: tuple[str, ...], crf: bool = True) -> Factory:
-    """The real pipeline, imported on first use (it brings torch); as ``roadtrace autolabel``."""
+def check_finite(st, prefix: str = "params") -> None:
+    """NaN / Infinity anywhere in a Struct: InputError naming the field (protobuf cannot even
+    serialize them back)."""
+    for key, value in st.fields.items():
+        _check_value(value, f"{prefix}.{key}")
 
-    def make(cfg: LabelerConfig):
-        from roadtrace.labeler.pipeline import Autolabeler
 
-        return Autolabeler(cfg, components=tuple(components), crf=crf)
+def _check_value(value, field: str) -> None:
+    kind = value.WhichOneof("kind")
+    if kind == "number_value" and not math.isfinite(value.number_value):
+        raise InputError(field, f"must be a finite number, got {value.number_value}")
+    if kind == "list_value":
+        for i, v in enumerate(value.list_value.values):
+            _check_value(v, f"{field}[{i}]")
+    elif kind == "struct_value":
+        check_finite(value.struct_value, field)
 
-    return make
+
+def check_bounds(mapping: dict, cfg: LabelerConfig) -> None:
+    """The server's maximum per client-settable param (config.PARAM_MAXIMA)."""
+    for key in mapping:
+        v = getattr(cfg, key, None)
+        if key in PARAM_MAXIMA and v is not None and not isinstance(v, bool) and v > PARAM_MAXIMA[key]:
+            raise InputError(f"params.{key}", f"{v!r} exceeds the server's maximum {PARAM_MAXIMA[key]!r}")
+        if key.endswith("_scan_loc"):
+            for i, c in enumerate(v):
+                if abs(c) > PARAM_VECTOR_MAX_ABS:
+                    raise InputError(f"params.{key}[{i}]", f"|{c!r}| exceeds the server's maximum "
+                                                            f"{PARAM_VECTOR_MAX_ABS!r} m")
+
+
+def _rigid(T: np.ndarray, tol: float = 1e-3) -> bool:
+    R = T[:3, :3]
+    return (np.allclose(T[3], [0, 0, 0, 1], atol=1e-9) and np.allclose(R.T @ R, np.eye(3), atol=tol)
+            and np.linalg.det(R) > 0)
 
 
 def check_pipeline(cfg: LabelerConfig, components: tuple[str, ...]) -> None:
@@ -88,6 +119,11 @@ def _calibration(msg, field: str) -> Calibration:
         raise InputError(f"{field}.dist_coeffs", f"at most 14 values, got {dist.size}")
     ext = codec.decode_floats(msg.extrinsics, 16, f"{field}.extrinsics").reshape(4, 4)
     g2l = codec.decode_floats(msg.gnss2lidar, 16, f"{field}.gnss2lidar").reshape(4, 4)
+    if np.isfinite(ext).all() and not _rigid(ext):
+        raise InputError(f"{field}.extrinsics", "not a rigid transform (rotation part must be orthonormal "
+                                                "with determinant +1, last row 0 0 0 1)")
+    if np.isfinite(g2l).all() and not np.allclose(g2l[3], [0, 0, 0, 1], atol=1e-9):
+        raise InputError(f"{field}.gnss2lidar", "last row must be 0 0 0 1")
     try:
         return Calibration(K, dist if dist.size else np.zeros(5), ext, g2l)
     except FrameError as e:  # messages name calibration.<field>
@@ -121,8 +157,20 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
         except ConfigError as e:  # the labeler's, naming the key
             raise ServiceConfigError(f"params: {e}") from None
         self.base = base
-        self.factory = factory or pipeline_factory(self.config.components, self.config.crf)
-        self.stats = Stats("calls", "frames", "failed_frames", "active_calls")
+        self.factory = factory or RealFactory(base, self.config.components, self.config.crf)
+        self.pool = make_pool(self.factory, self.config.label_workers)
+        self.stats = Stats("calls", "frames", "failed_frames", "active_calls", "streams")
+        self.streams = StreamLimiter(self.config.streams, self.config.stream_idle_s)  # the server's replaces it
+
+    def start(self) -> None:
+        """Start the label workers; each loads the pipeline (backbone) once, before SERVING."""
+        try:
+            self.pool.start()
+        except PipelineFailed as e:
+            raise ServiceConfigError(f"features: {e}") from None
+
+    def close(self) -> None:
+        self.pool.close()
 
     # ------------------------------------------------------------------------ call level
     def _call(self, calibration, poses, params, options, has) -> _Call:
@@ -132,6 +180,8 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
             raise InputError("poses", "missing")
         calib = _calibration(calibration, "calibration")
         stream = _poses(poses, "poses")
+        if has("params"):
+            check_finite(params)
         mapping = json_format.MessageToDict(params) if has("params") else {}
         for key in SERVER_KEYS:
             if key in mapping:
@@ -141,17 +191,25 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
             origin = OriginPoints.from_config(cfg)
         except (ConfigError, FrameError) as e:
             raise _retag(e, "params.") from None
+        check_bounds(mapping, cfg)
         enc = enum_value(options.encoding, _ENCODINGS, "options.encoding")
         return _Call(cfg, calib, stream, origin, enc)
 
-    def _pipeline(self, cfg: LabelerConfig, context):
-        try:
-            return self.factory(cfg)
-        except (ConfigError, FrameError, ValueError) as e:
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"params: the pipeline rejected the config: {e}")
-        except Exception as e:  # a missing backbone, weights, device, ...
-            log.exception("cannot build the pipeline")
-            context.abort(grpc.StatusCode.FAILED_PRECONDITION, f"cannot build the pipeline: {type(e).__name__}: {e}")
+    def _session(self, cfg: LabelerConfig, context):
+        """The call's pipeline (in a worker), as a context manager."""
+        import contextlib
+
+        @contextlib.contextmanager
+        def session():
+            try:
+                with self.pool.session(context, cfg) as s:
+                    yield s
+            except PipelineRejected as e:
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"params: the pipeline rejected the config: {e}")
+            except PipelineFailed as e:
+                context.abort(grpc.StatusCode.FAILED_PRECONDITION, f"cannot build the pipeline: {e}")
+
+        return session()
 
     # ------------------------------------------------------------------------ frame level
     def _frame(self, call: _Call, msg, i: int) -> Frame:
@@ -163,22 +221,38 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
         if not msg.HasField("scan"):
             raise InputError(p + "scan", "missing")
         pts = codec.decode_points(msg.scan.points, p + "scan.points", self.config.max_scan_points)
-        if msg.scan.n_rings == 0 and len(pts):
+        if not len(pts):
+            raise InputError(p + "scan.points", "empty: a frame needs its lidar scan")
+        if msg.scan.n_rings == 0:
             raise InputError(p + "scan.n_rings", "must be > 0 for a scan with points")
         ring = codec.decode_ring(msg.scan.ring, msg.scan.ring_type, len(pts), msg.scan.n_rings, p + "scan.ring")
+        populated = int(np.count_nonzero(np.bincount(ring, minlength=1)))
+        if populated < self.config.min_scan_rings:
+            raise InputError(p + "scan.ring", f"{populated} populated rings, fewer than min_scan_rings = "
+                                              f"{self.config.min_scan_rings}: no road profile to follow")
         if msg.HasField("poses"):
             poses = _poses(msg.poses, p + "poses")
         elif msg.pose_id >= len(call.poses):
             raise InputError(p + "pose_id", f"{msg.pose_id} outside the call's pose stream [0, {len(call.poses)})")
         else:
             poses = call.poses[msg.pose_id:]
-        calib = _calibration(msg.calibration, p + "calibration") if msg.HasField("calibration") else call.calib
+        if len(poses) < 2:
+            raise InputError(p + "poses", f"{len(poses)} pose from this frame on: the trajectory needs at least 2")
+        own = msg.HasField("calibration")
+        calib = _calibration(msg.calibration, p + "calibration") if own else call.calib
+        h, w = image.shape[:2]
+        cx, cy = float(calib.K[0, 2]), float(calib.K[1, 2])
+        if not (0 <= cx <= w and 0 <= cy <= h):
+            field, what = ((p + "calibration.camera_matrix", "principal point") if own
+                           else (p + "image", "the call's calibration.camera_matrix principal point"))
+            raise InputError(field, f"{what} ({cx:g}, {cy:g}) lies outside the {w}x{h} image: "
+                                    f"the calibration is not of this image")
         try:
             return Frame(msg.name, image, Scan(pts, ring, int(msg.scan.n_rings)), poses, calib, call.origin)
         except FrameError as e:
             raise _retag(e, p) from None
 
-    def _label(self, pipeline, call: _Call, msg, i: int, context):
+    def _label(self, session, call: _Call, msg, i: int, context):
         t0 = time.perf_counter()
         res = pb.FrameResult(name=msg.name, index=i)
         try:
@@ -191,16 +265,14 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
             return res
         check_deadline(context, f"labelling frames[{i}]")
         try:
-            labels = pipeline.label(frame)
-            mask, soft = np.asarray(labels.mask), np.asarray(labels.soft)
+            mask, soft = session.label(frame, f"frames[{i}]")
             if mask.shape != image_shape(frame) or soft.shape != image_shape(frame):
-                raise RuntimeError(f"pipeline returned mask {mask.shape} / soft {soft.shape} "
-                                   f"for an image of {image_shape(frame)}")
+                raise PipelineFailed(f"RuntimeError: pipeline returned mask {mask.shape} / soft {soft.shape} "
+                                     f"for an image of {image_shape(frame)}")
         except FrameError as e:
             res.status, res.message = pb.FRAME_STATUS_INVALID_ARGUMENT, f"frames[{i}]: {e}"
-        except Exception as e:
-            log.exception("frame %s failed", msg.name)
-            res.status, res.message = pb.FRAME_STATUS_FAILED, f"frames[{i}]: {type(e).__name__}: {e}"
+        except PipelineFailed as e:
+            res.status, res.message = pb.FRAME_STATUS_FAILED, f"frames[{i}]: {e}"
         else:
             res.status = pb.FRAME_STATUS_OK
             codec.fill_mask(res.mask, mask, call.encoding)
@@ -222,17 +294,18 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
                                   request.HasField)
             except InputError as e:
                 abort_input(context, e)
-            pipeline = self._pipeline(call.cfg, context)
             out = pb.AutolabelBatchResponse()
-            for i, msg in enumerate(request.frames):
-                check_deadline(context, f"frames[{i}]")
-                out.results.append(self._label(pipeline, call, msg, i, context))
+            with self._session(call.cfg, context) as session:
+                for i, msg in enumerate(request.frames):
+                    check_deadline(context, f"frames[{i}]")
+                    out.results.append(self._label(session, call, msg, i, context))
             return out
 
     def AutolabelStream(self, request_iterator, context):
-        with self.stats.active("active_calls"):
+        with self.stats.active("active_calls"), self.streams.open(context, self.stats) as slot:
             self.stats.add("calls")
-            first = next(iter(request_iterator), None)
+            request_iterator = slot.requests(iter(request_iterator))
+            first = next(request_iterator, None)
             if first is None:
                 return
             if first.WhichOneof("part") != "header":
@@ -243,14 +316,14 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
                 call = self._call(h.calibration, h.poses, h.params, h.options, h.HasField)
             except InputError as e:
                 abort_input(context, e, "header.")
-            pipeline = self._pipeline(call.cfg, context)
-            for i, msg in enumerate(request_iterator):
-                if not context.is_active():  # cancelled: stop pulling frames
-                    return
-                if msg.WhichOneof("part") != "frame":
-                    context.abort(grpc.StatusCode.INVALID_ARGUMENT,
-                                  f"messages[{i + 1}]: expected a frame, got {msg.WhichOneof('part')}")
-                yield self._label(pipeline, call, msg.frame, i, context)
+            with self._session(call.cfg, context) as session:
+                for i, msg in enumerate(request_iterator):
+                    if not context.is_active():  # cancelled: stop pulling frames
+                        return
+                    if msg.WhichOneof("part") != "frame":
+                        context.abort(grpc.StatusCode.INVALID_ARGUMENT,
+                                      f"messages[{i + 1}]: expected a frame, got {msg.WhichOneof('part')}")
+                    yield slot.out(self._label(session, call, msg.frame, i, context))
 
 
 def image_shape(frame: Frame) -> tuple[int, int]:

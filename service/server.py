@@ -239,14 +239,23 @@ def serve_segment(config: ServiceConfig, model=None, before_run: Callable[[], No
 
 
 def serve_autolabel(config: ServiceConfig, labeler_config=None, factory=None) -> Running:
-    """Start the autolabel server; ``factory(config)`` builds the per-call pipeline."""
+    """Start the autolabel server.
+
+    ``factory``: None (the labeler pipeline in worker processes), an object with ``load()`` /
+    ``build(cfg, state)`` (run in worker processes; picklable), or a plain ``factory(cfg)``
+    (run in the server's threads: tests)."""
     from . import autolabel
 
     servicer = autolabel.AutolabelServicer(config, labeler_config=labeler_config, factory=factory)
     if factory is None:
         autolabel.check_pipeline(servicer.base, config.components)
+    servicer.start()  # the workers have loaded the pipeline (backbone) before health says SERVING
 
     def reg(server, stopping):
         return autolabel.add_to_server(servicer, server), servicer
 
-    return start(config, [reg])
+    try:
+        return start(config, [reg])
+    except BaseException:
+        servicer.close()
+        raise
