@@ -118,6 +118,94 @@ class SegmentClient(_Client):
     def model_info(self, timeout: float | None = None):
         return self.stub.GetModelInfo(seg_pb.GetModelInfoRequest(), **self._kw(timeout))
 
+    def shared_memory(self, height: int, width: int, probability: bool = False) -> "SharedMemorySession":
+        """Same-host zero-copy I/O for images of one size: see :class:`SharedMemorySession`."""
+        return SharedMemorySession(self, height, width, probability)
+
+
+class SharedMemoryRegion:
+    """A POSIX shared-memory object made by this process (``/dev/shm/<key>``), mapped; Linux."""
+
+    def __init__(self, key: str, byte_size: int):
+        import mmap
+        import os
+
+        self.key, self.byte_size = key, int(byte_size)
+        self.path = f"/dev/shm/{key.lstrip('/')}"
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            os.ftruncate(fd, self.byte_size)
+            self.mapping = mmap.mmap(fd, self.byte_size)
+        finally:
+            os.close(fd)
+
+    def array(self, offset: int, shape: tuple[int, ...], dtype) -> np.ndarray:
+        n = int(np.prod(shape)) * np.dtype(dtype).itemsize
+        return np.frombuffer(self.mapping, dtype, count=n // np.dtype(dtype).itemsize, offset=offset).reshape(shape)
+
+    def close(self) -> None:
+        import os
+
+        try:
+            os.unlink(self.path)
+        except FileNotFoundError:
+            pass
+
+
+class SharedMemorySession:
+    """One shared-memory region holding an RGB image, its mask (and probability), registered
+    with the server: ``segment(rgb)`` copies the image in, the server reads it and writes the
+    mask there; nothing but the request's few fields crosses gRPC.  Same host only."""
+
+    def __init__(self, client: SegmentClient, height: int, width: int, probability: bool = False):
+        import os
+        import uuid
+
+        self.client, self.h, self.w, self.probability = client, int(height), int(width), probability
+        px = self.h * self.w
+        self._mask_at, self._prob_at = 3 * px, 4 * px
+        size = 4 * px + (4 * px if probability else 0)
+        self.name = f"roadtrace-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self.region = SharedMemoryRegion(self.name, size)
+        self.image = self.region.array(0, (self.h, self.w, 3), np.uint8)  # write frames here directly
+        self.mask = self.region.array(self._mask_at, (self.h, self.w), np.uint8)
+        self.prob = self.region.array(self._prob_at, (self.h, self.w), "<f4") if probability else None
+        try:
+            client.stub.RegisterSharedMemory(seg_pb.RegisterSharedMemoryRequest(
+                name=self.name, key=f"/{self.name}", offset=0, byte_size=size), **client._kw(None))
+        except grpc.RpcError:
+            self.region.close()
+            raise
+        self.request = seg_pb.SegmentRequest(mask_encoding=codec.MASK_ENCODING_RAW)
+        src = self.request.image.shm
+        src.ref.region, src.ref.byte_size = self.name, 3 * px
+        src.height, src.width, src.format = self.h, self.w, codec.PIXEL_FORMAT_RGB8
+        self.request.mask_shm.region, self.request.mask_shm.offset = self.name, self._mask_at
+        if probability:
+            self.request.probability_shm.region, self.request.probability_shm.offset = self.name, self._prob_at
+
+    def segment(self, rgb: np.ndarray | None = None, timeout: float | None = None) -> SegmentResult:
+        """Segment ``rgb`` (None: what is already in ``self.image``); the mask is a copy."""
+        if rgb is not None:
+            self.image[...] = rgb
+        resp = self.client.stub.Segment(self.request, **self.client._kw(timeout))
+        prob = self.prob.copy() if self.prob is not None else None
+        return SegmentResult(resp.id, self.mask != 0, prob, resp.road_fraction, resp.inference_ms, None, resp)
+
+    def close(self) -> None:
+        try:
+            self.client.stub.UnregisterSharedMemory(seg_pb.UnregisterSharedMemoryRequest(name=self.name),
+                                                    **self.client._kw(None))
+        except grpc.RpcError:
+            pass
+        self.region.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
 
 # ---------------------------------------------------------------------------- autolabel
 def calibration_message(calib, pb):

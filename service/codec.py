@@ -24,6 +24,12 @@ MASK_ENCODING_PNG, MASK_ENCODING_RAW = 0, 1
 RING_TYPE_INT32, RING_TYPE_UINT16 = 0, 1
 _CHANNELS = {PIXEL_FORMAT_RGB8: 3, PIXEL_FORMAT_BGR8: 3, PIXEL_FORMAT_GRAY8: 1}
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", 0)  # OpenCV >= 4.10 decodes straight to RGB
+# Binary masks: no row filter + run-length deflate is ~4x faster than the defaults and smaller.
+_MASK_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+if hasattr(cv2, "IMWRITE_PNG_FILTER"):
+    _MASK_PNG += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+                  cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
@@ -95,7 +101,7 @@ def image_size(msg, field: str = "image", max_pixels: int = 4096 * 4096) -> tupl
         raise InputError(field, "missing (set encoded or raw)")
     if kind == "encoded":
         return _encoded_size(msg.encoded, f"{field}.encoded", max_pixels)
-    raw, field = msg.raw, f"{field}.raw"
+    raw, field = (msg.raw, f"{field}.raw") if kind == "raw" else (msg.shm, f"{field}.shm")
     h, w = int(raw.height), int(raw.width)
     if h == 0 or w == 0:
         raise InputError(f"{field}.height" if h == 0 else f"{field}.width", "must be > 0")
@@ -103,13 +109,26 @@ def image_size(msg, field: str = "image", max_pixels: int = 4096 * 4096) -> tupl
     return w, h
 
 
-def decode_image(msg, field: str = "image", max_pixels: int = 4096 * 4096) -> np.ndarray:
-    """An ``Image`` message -> (H, W, 3) uint8 RGB (a raw RGB8 image: a view of the message bytes)."""
+def decode_image(msg, field: str = "image", max_pixels: int = 4096 * 4096, shm=None) -> np.ndarray:
+    """An ``Image`` message -> (H, W, 3) uint8 RGB (a raw RGB8 image: a view of the message
+    bytes, or of the shared memory for a ``shm`` image; ``shm``: the server's shm.Registry)."""
     kind = msg.WhichOneof("source") if msg is not None else None
     if kind is None:
         raise InputError(field, "missing (set encoded or raw)")
     if kind == "encoded":
         return _decode_encoded(msg.encoded, f"{field}.encoded", max_pixels)
+    if kind == "shm":
+        if shm is None:
+            raise InputError(f"{field}.shm", "this service takes no shared-memory images")
+        m, f = msg.shm, f"{field}.shm"
+        if m.format not in _CHANNELS:
+            raise InputError(f"{f}.format", "must be RGB8, BGR8 or GRAY8")
+        need = int(m.height) * int(m.width) * _CHANNELS[m.format]
+        size = int(m.ref.byte_size) or need
+        if size != need:
+            raise InputError(f"{f}.ref.byte_size", f"{size} bytes do not match height*width*channels = {need}")
+        data = shm.view(m.ref.region, int(m.ref.offset), need, f"{f}.ref")
+        return _pixels(data, int(m.height), int(m.width), m.format, f, max_pixels)
     return _decode_raw(msg.raw, f"{field}.raw", max_pixels)
 
 
@@ -129,11 +148,11 @@ def _encoded_size(data: bytes, field: str, max_pixels: int) -> tuple[int, int]:
 
 def _decode_encoded(data: bytes, field: str, max_pixels: int) -> np.ndarray:
     _encoded_size(data, field, max_pixels)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), _IMREAD_RGB or cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(field, f"cannot decode the image ({len(data)} bytes)")
     _check_pixels(field, img.shape[1], img.shape[0], max_pixels)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img if _IMREAD_RGB else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def _decode_raw(raw, field: str, max_pixels: int) -> np.ndarray:
@@ -148,15 +167,23 @@ def _decode_raw(raw, field: str, max_pixels: int) -> np.ndarray:
             f"{field}.data",
             f"{len(raw.data)} bytes do not match height*width*channels = {h}*{w}*{c} = {h * w * c}",
         )
-    arr = np.frombuffer(raw.data, np.uint8).reshape(h, w, c)
-    if raw.format == PIXEL_FORMAT_BGR8:
+    return _pixels(raw.data, h, w, raw.format, field, max_pixels)
+
+
+def _pixels(data, h: int, w: int, fmt: int, field: str, max_pixels: int) -> np.ndarray:
+    if h == 0 or w == 0:
+        raise InputError(f"{field}.height" if h == 0 else f"{field}.width", "must be > 0")
+    _check_pixels(field, w, h, max_pixels)
+    c = _CHANNELS[fmt]
+    arr = np.frombuffer(data, np.uint8).reshape(h, w, c)
+    if fmt == PIXEL_FORMAT_BGR8:
         return np.ascontiguousarray(arr[:, :, ::-1])
-    if raw.format == PIXEL_FORMAT_GRAY8:
+    if fmt == PIXEL_FORMAT_GRAY8:
         return np.repeat(arr, 3, axis=2)
     return arr  # read-only view of the message bytes: no copy of an image that is only read
 
 
-def answer_bytes(h: int, w: int, encoding: int, probability: bool, n: int = 1) -> int:
+def answer_bytes(h: int, w: int, encoding: int, probability: bool, n: int = 1, mask: bool = True) -> int:
     """An upper bound on the bytes a mask (and probability) of n (h, w) images take on the wire.
 
     Raw: 1 byte per mask pixel, 4 per probability pixel.  PNG: stored (incompressible)
@@ -164,17 +191,17 @@ def answer_bytes(h: int, w: int, encoding: int, probability: bool, n: int = 1) -
     """
     px = h * w
     if encoding == MASK_ENCODING_RAW:
-        per = px * (5 if probability else 1)
+        per = px * ((1 if mask else 0) + (4 if probability else 0))
     else:
         png = h * (w + 1) + 5 * (h * (w + 1) // 16384 + 1) + 256
-        per = png * (2 if probability else 1)
+        per = png * ((1 if mask else 0) + (1 if probability else 0))
     return n * (per + 64)
 
 
 def check_answer_size(field: str, h: int, w: int, encoding: int, probability: bool, limit: int,
-                      n: int = 1) -> None:
+                      n: int = 1, mask: bool = True) -> None:
     """TooLarge before any work when the answer could not be sent under ``limit`` bytes."""
-    need = answer_bytes(h, w, encoding, probability, n)
+    need = answer_bytes(h, w, encoding, probability, n, mask)
     if need > limit:
         what = "mask and probability" if probability else "mask"
         raise TooLarge(field, f"the {what} of a {w}x{h} image take up to {need} bytes, over "
@@ -233,8 +260,8 @@ def decode_floats(values, n: int | None, field: str) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- maps out
-def _png(img: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+def _png(img: np.ndarray, params=(cv2.IMWRITE_PNG_COMPRESSION, 1)) -> bytes:
+    ok, buf = cv2.imencode(".png", img, list(params))
     if not ok:  # pragma: no cover - only impossible shapes fail
         raise ValueError(f"cannot encode an array of shape {img.shape} as PNG")
     return buf.tobytes()
@@ -251,7 +278,7 @@ def fill_mask(msg, mask: np.ndarray, encoding: int) -> None:
     if encoding == MASK_ENCODING_RAW:
         msg.data = u8.tobytes()
     else:
-        msg.data = _png(u8 * np.uint8(255))
+        msg.data = _png(u8 * np.uint8(255), _MASK_PNG)
 
 
 def fill_soft(msg, soft: np.ndarray, encoding: int) -> None:

@@ -8,6 +8,8 @@ import grpc
 import numpy as np
 
 from . import codec, protos
+from . import shm as shm_mod
+from .stats import ModelStats, Timer
 from .codec import InputError
 from .config import ServiceConfig
 from .model import Segmenter
@@ -24,34 +26,71 @@ class SegmentServicer(pb_grpc.RoadSegmentationServicer):
     """``before_run`` (optional) is called after an image is decoded and before the model runs."""
 
     def __init__(self, model: Segmenter, config: ServiceConfig | None = None,
-                 before_run: Callable[[], None] | None = None):
+                 before_run: Callable[[], None] | None = None, model_stats: ModelStats | None = None):
         self.model = model
+        self.model_stats = model_stats if model_stats is not None else ModelStats()
         self.config = config or ServiceConfig()
         self.before_run = before_run
         self.stats = Stats("runs", "streams", "stream_items", "rejected")
         self.streams = StreamLimiter(self.config.streams, self.config.stream_idle_s)  # the server's replaces it
+        self.shm = shm_mod.Registry()  # the server's (shared with KServe) replaces it
 
     # ------------------------------------------------------------------------ one image
     def _segment(self, req, context, index: int = 0):
+        timer = Timer(self.model_stats)
+        try:
+            resp = self._segment_timed(req, context, index, timer)
+        except BaseException:
+            timer.done(False)
+            raise
+        timer.done(True)
+        return resp
+
+    def _segment_timed(self, req, context, index: int, timer: Timer):
         enum_value(req.mask_encoding, _ENCODINGS, "mask_encoding")
         check_id(req.id)
         cfg = self.config
         w, h = codec.image_size(req.image, "image", cfg.max_image_pixels)
-        codec.check_answer_size("image", h, w, req.mask_encoding, req.return_probability, cfg.max_message_bytes)
+        mask_out = prob_out = None
+        if req.HasField("mask_shm"):
+            mask_out = self._out_view(req.mask_shm, h * w, "mask_shm")
+        want_prob = req.return_probability or req.HasField("probability_shm")
+        if req.HasField("probability_shm"):
+            prob_out = self._out_view(req.probability_shm, 4 * h * w, "probability_shm")
+        codec.check_answer_size("image", h, w, req.mask_encoding, want_prob and prob_out is None,
+                                cfg.max_message_bytes, mask=mask_out is None)
         check_deadline(context, "decoding the image")
-        img = codec.decode_image(req.image, "image", cfg.max_image_pixels)
+        timer.mark("input")
+        img = codec.decode_image(req.image, "image", cfg.max_image_pixels, shm=self.shm)
         if self.before_run is not None:
             self.before_run()
         check_deadline(context, "running the model")
-        probs, masks, ms = self.model.segment([img], probability=req.return_probability)
+        timer.mark("infer")
+        probs, masks, ms = self.model.segment([img], probability=want_prob)
+        timer.mark("output")
         self.stats.add("runs")
         mask = masks[0]
         resp = pb.SegmentResponse(id=req.id, index=index, inference_ms=ms,
                                   road_fraction=np.count_nonzero(mask) / mask.size if mask.size else 0.0)
-        codec.fill_mask(resp.mask, mask, req.mask_encoding)
-        if req.return_probability:
+        if mask_out is not None:
+            np.frombuffer(mask_out, np.uint8)[:] = mask.view(np.uint8).reshape(-1)
+            resp.mask.height, resp.mask.width = h, w
+            resp.mask.encoding, resp.mask.in_shared_memory = codec.MASK_ENCODING_RAW, True
+        else:
+            codec.fill_mask(resp.mask, mask, req.mask_encoding)
+        if prob_out is not None:
+            np.frombuffer(prob_out, "<f4")[:] = np.asarray(probs[0], "<f4").reshape(-1)
+            resp.probability.height, resp.probability.width = h, w
+            resp.probability.encoding, resp.probability.in_shared_memory = codec.MASK_ENCODING_RAW, True
+        elif want_prob:
             codec.fill_soft(resp.probability, probs[0], req.mask_encoding)
         return resp
+
+    def _out_view(self, ref, need: int, field: str) -> memoryview:
+        size = int(ref.byte_size) or need
+        if size < need:
+            raise InputError(f"{field}.byte_size", f"{size} bytes, the output needs {need}")
+        return self.shm.view(ref.region, int(ref.offset), need, field)
 
     def Segment(self, request, context):
         try:
@@ -75,6 +114,21 @@ class SegmentServicer(pb_grpc.RoadSegmentationServicer):
                         error=pb.Error(code=e.code.value[0], message=f"requests[{i}].{e}"),
                     )
                 yield slot.out(resp)
+
+    # ------------------------------------------------------------------------ shared memory
+    def RegisterSharedMemory(self, request, context):
+        shm_mod.serve_register(self.shm, request, context)
+        return pb.RegisterSharedMemoryResponse()
+
+    def UnregisterSharedMemory(self, request, context):
+        shm_mod.serve_unregister(self.shm, request, context)
+        return pb.UnregisterSharedMemoryResponse()
+
+    def SharedMemoryStatus(self, request, context):
+        regions = shm_mod.serve_status(self.shm, request, context)
+        return pb.SharedMemoryStatusResponse(regions=[
+            pb.RegisterSharedMemoryRequest(name=r.name, key=r.key, offset=r.offset, byte_size=r.byte_size)
+            for r in regions])
 
     def GetModelInfo(self, request, context):
         m = self.model.meta

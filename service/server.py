@@ -179,7 +179,10 @@ def start(config: ServiceConfig, register: list[Callable[[grpc.Server, threading
         options=options, interceptors=interceptors, maximum_concurrent_rpcs=config.max_concurrent_rpcs,
     )
     stopping = threading.Event()
+    from .shm import Registry
+
     limiter = StreamLimiter(config.streams, config.stream_idle_s)  # shared by every service
+    regions = Registry()  # shared memory: one registry for roadtrace.v1 and KServe
     names, servicers = [], {}
     for reg in register:
         name, servicer = reg(server, stopping)
@@ -187,6 +190,8 @@ def start(config: ServiceConfig, register: list[Callable[[grpc.Server, threading
         servicers[name] = servicer
         if hasattr(servicer, "streams"):
             servicer.streams = limiter
+        if hasattr(servicer, "shm"):
+            servicer.shm = regions
     hs = health.HealthServicer(experimental_non_blocking=True)
     health_pb2_grpc.add_HealthServicer_to_server(hs, server)
     for name in ["", *names]:
@@ -225,14 +230,18 @@ def serve_segment(config: ServiceConfig, model=None, before_run: Callable[[], No
             raise ConfigError("model: required to serve segment")
         model = Segmenter(config.model, config.providers, config.threads)
 
+    from .stats import ModelStats
+
+    model_stats = ModelStats()  # one model: both protocols report into the same statistics
+
     def seg(server, stopping):
-        s = segment.SegmentServicer(model, config, before_run=before_run)
+        s = segment.SegmentServicer(model, config, before_run=before_run, model_stats=model_stats)
         return segment.add_to_server(s, server), s
 
     def ks(server, stopping):
         from . import kserve
 
-        s = kserve.KServeServicer(model, config, ready=lambda: not stopping.is_set())
+        s = kserve.KServeServicer(model, config, ready=lambda: not stopping.is_set(), model_stats=model_stats)
         return kserve.add_to_server(s, server), s
 
     return start(config, [seg, ks] if config.kserve else [seg])

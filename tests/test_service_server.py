@@ -50,7 +50,8 @@ def test_reflection_lists_and_describes_services(seg_server):
         infer = pool.FindMessageTypeByName("inference.ModelInferRequest")
         assert infer.fields_by_name["raw_input_contents"].number == 7
         seg = pool.FindServiceByName(SEG)
-        assert {m.name for m in seg.methods} == {"Segment", "SegmentStream", "GetModelInfo"}
+        assert {m.name for m in seg.methods} == {"Segment", "SegmentStream", "GetModelInfo", "RegisterSharedMemory",
+                                                "UnregisterSharedMemory", "SharedMemoryStatus"}
         assert seg.methods_by_name["SegmentStream"].client_streaming
 
 
