@@ -75,12 +75,16 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
     if svc:
         lat = svc["latency"]
         d = lat["direct_session_run"]
-        for k in ("segment_raw", "segment_png"):
+        for k in ("segment_raw", "segment_shm", "segment_png"):
+            if k not in lat:
+                continue
             v = lat[k]
             out.append((f"service {k} p50 / p99 vs session.run", f"{v['p50_ms']:.1f} / {v['p99_ms']:.1f} ms",
                         f"{v['ratio_p50']:.2f} / {v['ratio_p99']:.2f} x ({d['p50_ms']:.1f} / {d['p99_ms']:.1f} ms)"))
         for c, rps in svc["throughput_rps"].items():
             out.append((f"service throughput, {c} client(s)", f"{rps:.0f} req/s", ""))
+        for k, t in svc.get("targets", {}).items():
+            out.append((f"service target {k}", f"{t['value']:.2f}", t["target"]))
         m = svc["server_rss_kib"]
         out.append((f"service RSS before / after {m['requests']} requests",
                     f"{m['before'] / 1024:.0f} / {m['after'] / 1024:.0f} MiB", f"{m['after'] / m['before']:.3f}"))

@@ -1,18 +1,24 @@
 """Segment service cost: gRPC Segment vs a direct onnxruntime session.run, throughput, memory.
 
     python -m bench.bench_service [--model FILE] [--threads 1] [--latency-n 300]
-                                  [--throughput-s 3] [--memory-n 2000] [--json FILE]
+                                  [--throughput-s 3] [--memory-n 2000] [--lraspp FILE | --no-lraspp]
+                                  [--json FILE]
 
 Without ``--model`` a contract model (docs/CONTRACTS.md; a per-pixel weighted channel sum, so
 the model itself costs little and the service's own overhead shows) is generated at the
 paper's input size, 400x1224.  The server runs as ``roadtrace serve segment`` in a child
 process on an ephemeral localhost port, with the same onnxruntime thread count as the direct
-session in this process.  Reported, in one run on one image:
+session in this process.  Reported, in one run on one image, the calls interleaved (one
+direct, one of each served kind, repeated) so that a loaded machine weighs on all alike:
 
 * latency, p50 / p99 ms: direct ``session.run``; Segment with a raw RGB8 image in and a raw
-  mask out; Segment with PNG in and PNG out (what ``roadtrace client segment`` sends);
-  and the ratios Segment / direct;
-* throughput, requests/s, with 1, 2 and 4 concurrent clients (each its own channel; raw);
+  mask out; Segment through shared memory (image, mask: ``SegmentClient.shared_memory``);
+  Segment with PNG in and PNG out (what ``roadtrace client segment`` sends);
+* the issue's targets: raw overhead p50 (ms over ``session.run``), shared-memory overhead,
+  PNG ratio, the demo's LRASPP-MobileNetV3 model served vs its ``session.run`` (exported here
+  with random weights when torch is installed, or ``--lraspp FILE``), and the throughput of
+  8 concurrent clients vs 8 threads calling ``session.run`` directly;
+* throughput, requests/s, with 1, 2, 4 and 8 concurrent clients (each its own channel; raw);
 * the server's resident memory (psutil if present, else /proc/PID/status VmRSS) before and
   after ``--memory-n`` more requests.
 """
@@ -84,97 +90,224 @@ def _start_server(model: Path, threads: int, workers: int):
 
 
 def _throughput(target: str, img: np.ndarray, clients: int, seconds: float) -> float:
-    from roadtrace.service.client import SegmentClient
+    from roadtrace.service.client import SegmentClient, segment_request
 
     counts = [0] * clients
     errors: list[str] = []
-    stop = time.perf_counter() + seconds
+    req = segment_request(img, raw_mask=True)
+    barrier = threading.Barrier(clients + 1)
+    box = {}
 
     def worker(k: int) -> None:
         with SegmentClient(target, timeout=30) as c:
-            c.segment(img, raw_mask=True)  # connect before the clock matters
-            for _ in range(100_000):  # bounded
-                if time.perf_counter() >= stop:
-                    return
-                c.segment(img, raw_mask=True)
+            c.stub.Segment(req)  # connect before the clock matters
+            barrier.wait()
+            box["go"].wait()
+            stop = box["stop"]
+            while time.perf_counter() < stop:
+                c.stub.Segment(req)
                 counts[k] += 1
 
+    return _run_threads(worker, clients, seconds, counts, errors, barrier, box)
+
+
+def _direct_throughput(sess, img: np.ndarray, threads: int, seconds: float) -> float:
+    counts = [0] * threads
+    errors: list[str] = []
+    feed = {"image": img[None]}
+    barrier = threading.Barrier(threads + 1)
+    box = {}
+
+    def worker(k: int) -> None:
+        sess.run(["probability", "mask"], feed)
+        barrier.wait()
+        box["go"].wait()
+        stop = box["stop"]
+        while time.perf_counter() < stop:
+            sess.run(["probability", "mask"], feed)
+            counts[k] += 1
+
+    return _run_threads(worker, threads, seconds, counts, errors, barrier, box)
+
+
+def _run_threads(worker, n, seconds, counts, errors, barrier, box) -> float:
     def guarded(k: int) -> None:
         try:
             worker(k)
         except Exception as e:  # reported, not hidden
             errors.append(repr(e))
+            barrier.abort()
 
-    threads = [threading.Thread(target=guarded, args=(k,)) for k in range(clients)]
-    t0 = time.perf_counter()
+    box["go"] = threading.Event()
+    threads = [threading.Thread(target=guarded, args=(k,)) for k in range(n)]
     for t in threads:
         t.start()
+    try:
+        barrier.wait(timeout=60)
+    except threading.BrokenBarrierError:
+        pass
+    t0 = time.perf_counter()
+    box["stop"] = t0 + seconds
+    box["go"].set()
     for t in threads:
         t.join()
     if errors:
-        raise RuntimeError(f"{len(errors)} client errors, first: {errors[0]}")
+        raise RuntimeError(f"{len(errors)} errors, first: {errors[0]}")
     return sum(counts) / (time.perf_counter() - t0)
 
 
-def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, memory_n: int) -> dict:
+def lraspp_model(path: Path, h: int = 400, w: int = 1224) -> Path | None:
+    """The demo's LRASPP-MobileNetV3-Large (random weights) exported under the contract; None
+    without torch."""
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        return None
+    from roadtrace.export.onnx_export import finalize, torch_to_onnx
+    from roadtrace.predictor.models import ContractSegmenter, build_segmenter
+
+    module = ContractSegmenter(build_segmenter("lraspp_mobilenet_v3_large"), 0.5).eval()
+    torch_to_onnx(module, path, h, w, True, 17)
+    finalize(path, {"roadtrace.input_height": str(h), "roadtrace.input_width": str(w),
+                    "roadtrace.threshold": "0.5", "roadtrace.arch": "lraspp_mobilenet_v3_large",
+                    "roadtrace.version": "bench"}, h, w, True)
+    return path
+
+
+def _session(model: Path, threads: int):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    if threads:
+        so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
+    return ort.InferenceSession(str(model), so, providers=["CPUExecutionProvider"])
+
+
+def _image(h: int, w: int) -> np.ndarray:
+    import cv2
+
+    rng = np.random.default_rng(0)
+    return cv2.resize(rng.integers(0, 256, (h // 8, w // 8, 3), dtype=np.uint8), (w, h))
+
+
+def _interleaved(fns: dict, n: int, warmup: int = 5) -> dict[str, list[float]]:
+    """Each fn once per round, the order rotating, n rounds: noise falls on all alike."""
+    names = list(fns)
+    for _ in range(warmup):
+        for k in names:
+            fns[k]()
+    out = {k: [] for k in names}
+    for r in range(n):
+        for j in range(len(names)):
+            k = names[(r + j) % len(names)]
+            t0 = time.perf_counter()
+            fns[k]()
+            out[k].append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
+def _stop(proc) -> None:
+    proc.terminate()
+    try:
+        proc.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, memory_n: int,
+        lraspp: Path | None | bool = True) -> dict:
     import cv2
     import onnxruntime as ort
 
     from roadtrace.service.client import SegmentClient, segment_request
 
-    tmp = None
+    tmp = tempfile.TemporaryDirectory(prefix="bench-service-")
+    generated = model is None
     if model is None:
-        tmp = tempfile.TemporaryDirectory(prefix="bench-service-")
         model = contract_model(Path(tmp.name) / "contract_400x1224.onnx")
-    so = ort.SessionOptions()
-    if threads:
-        so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
-    sess = ort.InferenceSession(str(model), so, providers=["CPUExecutionProvider"])
+    sess = _session(model, threads)
     props = sess.get_modelmeta().custom_metadata_map
     h, w = int(props["roadtrace.input_height"]), int(props["roadtrace.input_width"])
-    rng = np.random.default_rng(0)
-    img = cv2.resize(rng.integers(0, 256, (h // 8, w // 8, 3), dtype=np.uint8), (w, h))
+    img = _image(h, w)
     png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes()
-    proc, target = _start_server(model, threads, workers=8)
+    proc, target = _start_server(model, threads, workers=9)
     try:
-        with SegmentClient(target, timeout=30) as c:
+        with SegmentClient(target, timeout=30) as c, c.shared_memory(h, w) as shm:
             direct_mask = sess.run(["mask"], {"image": img[None]})[0][0] != 0
             if not np.array_equal(c.segment(img, raw_mask=True).mask, direct_mask):
                 raise RuntimeError("the service's mask differs from the direct run")
+            if not np.array_equal(shm.segment(img).mask, direct_mask):
+                raise RuntimeError("the service's shared-memory mask differs from the direct run")
             raw_req = segment_request(img, raw_mask=True)
             png_req = segment_request(png)
             feed = {"image": img[None]}
-            lat = {
-                "direct_session_run": _timed(lambda: sess.run(["probability", "mask"], feed), latency_n),
-                "segment_raw": _timed(lambda: c.stub.Segment(raw_req, timeout=30), latency_n),
-                "segment_png": _timed(lambda: c.stub.Segment(png_req, timeout=30), latency_n),
-            }
-            tput = {str(k): _throughput(target, img, k, throughput_s) for k in (1, 2, 4)}
+
+            def via_shm():
+                shm.image[...] = img  # the client's copy of a new frame into the region
+                c.stub.Segment(shm.request, timeout=30)
+                return shm.mask.copy()
+
+            lat = _interleaved({
+                "direct_session_run": lambda: sess.run(["probability", "mask"], feed),
+                "segment_raw": lambda: c.stub.Segment(raw_req, timeout=30),
+                "segment_shm": via_shm,
+                "segment_png": lambda: c.stub.Segment(png_req, timeout=30),
+            }, latency_n)
+            tput = {str(k): _throughput(target, img, k, throughput_s) for k in (1, 2, 4, 8)}
+            direct8 = _direct_throughput(sess, img, 8, throughput_s)
             rss_before = rss_kib(proc.pid)
             for _ in range(memory_n):
                 c.stub.Segment(raw_req, timeout=30)
             rss_after = rss_kib(proc.pid)
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        if tmp is not None:
-            tmp.cleanup()
+        _stop(proc)
     summary = {k: {"p50_ms": _pct(v, 50), "p99_ms": _pct(v, 99), "n": len(v)} for k, v in lat.items()}
     d50, d99 = summary["direct_session_run"]["p50_ms"], summary["direct_session_run"]["p99_ms"]
-    for k in ("segment_raw", "segment_png"):
+    for k in ("segment_raw", "segment_shm", "segment_png"):
         summary[k]["ratio_p50"] = summary[k]["p50_ms"] / d50
         summary[k]["ratio_p99"] = summary[k]["p99_ms"] / d99
+    targets = {
+        "raw_overhead_p50_ms": (summary["segment_raw"]["p50_ms"] - d50, "<= 2 ms"),
+        "shm_overhead_p50_ms": (summary["segment_shm"]["p50_ms"] - d50, "<= 1 ms"),
+        "png_ratio_p50": (summary["segment_png"]["ratio_p50"], "<= 1.3x"),
+        "clients8_vs_direct8_threads": (tput["8"] / direct8, ">= 0.90"),
+    }
+    lr = None
+    if lraspp:
+        lr_path = lraspp if isinstance(lraspp, Path) else lraspp_model(Path(tmp.name) / "lraspp.onnx", h, w)
+        if lr_path is not None:
+            lr = _lraspp(lr_path, threads, max(10, latency_n // 4))
+            targets["lraspp_ratio_p50"] = (lr["ratio_p50"], "<= 1.05x")
+    tmp.cleanup()
     return {
-        "model": str(model) if tmp is None else f"generated contract model {h}x{w}",
+        "model": f"generated contract model {h}x{w}" if generated else str(model),
         "input": [h, w], "onnxruntime_threads": threads, "cpu_count": os.cpu_count(),
         "platform": platform.platform(), "onnxruntime": ort.__version__,
-        "latency": summary, "throughput_rps": tput,
+        "latency": summary, "throughput_rps": tput, "direct_8_threads_rps": direct8, "lraspp": lr,
+        "targets": {k: {"value": v, "target": t} for k, (v, t) in targets.items()},
         "server_rss_kib": {"before": rss_before, "after": rss_after, "requests": memory_n,
                            "growth": rss_after - rss_before},
     }
+
+
+def _lraspp(model: Path, threads: int, n: int) -> dict:
+    """LRASPP served (raw in / raw out) vs its own session.run, interleaved."""
+    from roadtrace.service.client import SegmentClient, segment_request
+
+    sess = _session(model, threads)
+    props = sess.get_modelmeta().custom_metadata_map
+    img = _image(int(props["roadtrace.input_height"]), int(props["roadtrace.input_width"]))
+    proc, target = _start_server(model, threads, workers=9)
+    try:
+        with SegmentClient(target, timeout=120) as c:
+            req = segment_request(img, raw_mask=True)
+            feed = {"image": img[None]}
+            lat = _interleaved({"direct_session_run": lambda: sess.run(["probability", "mask"], feed),
+                                "segment_raw": lambda: c.stub.Segment(req, timeout=120)}, n, warmup=2)
+    finally:
+        _stop(proc)
+    d, s = _pct(lat["direct_session_run"], 50), _pct(lat["segment_raw"], 50)
+    return {"model": str(model), "direct_p50_ms": d, "segment_raw_p50_ms": s, "ratio_p50": s / d, "n": n}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -184,9 +317,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--latency-n", type=int, default=300)
     p.add_argument("--throughput-s", type=float, default=3.0, help="seconds per client count")
     p.add_argument("--memory-n", type=int, default=2000)
+    p.add_argument("--lraspp", type=Path, help="LRASPP contract model (default: exported here if torch is installed)")
+    p.add_argument("--no-lraspp", action="store_true", help="skip the LRASPP comparison")
     p.add_argument("--json", type=Path, help="also write the results here")
     a = p.parse_args(argv)
-    r = run(a.model, a.threads, a.latency_n, a.throughput_s, a.memory_n)
+    r = run(a.model, a.threads, a.latency_n, a.throughput_s, a.memory_n,
+            lraspp=False if a.no_lraspp else (a.lraspp or True))
     print(f"model: {r['model']}  ({r['cpu_count']} CPUs, onnxruntime {r['onnxruntime']}, "
           f"{r['onnxruntime_threads']} intra-op thread(s))")
     print(f"{'latency':<22}{'p50 ms':>9}{'p99 ms':>9}{'x p50':>8}{'x p99':>8}")
@@ -194,7 +330,15 @@ def main(argv: list[str] | None = None) -> int:
         ratio = f"{v.get('ratio_p50', 1):>8.2f}{v.get('ratio_p99', 1):>8.2f}"
         print(f"{k:<22}{v['p50_ms']:>9.2f}{v['p99_ms']:>9.2f}{ratio}")
     print("throughput (raw RGB8 in, raw mask out): " +
-          ", ".join(f"{k} client(s) {v:.0f} req/s" for k, v in r["throughput_rps"].items()))
+          ", ".join(f"{k} client(s) {v:.0f} req/s" for k, v in r["throughput_rps"].items()) +
+          f"; 8 threads calling session.run: {r['direct_8_threads_rps']:.0f} req/s")
+    if r["lraspp"]:
+        lr = r["lraspp"]
+        print(f"LRASPP-MobileNetV3 (random weights): session.run p50 {lr['direct_p50_ms']:.1f} ms, "
+              f"Segment raw p50 {lr['segment_raw_p50_ms']:.1f} ms")
+    print(f"{'target':<30}{'value':>9}  target")
+    for k, v in r["targets"].items():
+        print(f"{k:<30}{v['value']:>9.2f}  {v['target']}")
     m = r["server_rss_kib"]
     print(f"server RSS: {m['before'] / 1024:.1f} MiB before, {m['after'] / 1024:.1f} MiB after "
           f"{m['requests']} more requests ({m['growth'] / 1024:+.1f} MiB)")

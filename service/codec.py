@@ -147,7 +147,7 @@ def _encoded_size(data: bytes, field: str, max_pixels: int) -> tuple[int, int]:
 
 
 def _decode_encoded(data: bytes, field: str, max_pixels: int) -> np.ndarray:
-    _encoded_size(data, field, max_pixels)
+    _encoded_size(data, field, max_pixels)  # (image_size read the header before: cheap)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), _IMREAD_RGB or cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(field, f"cannot decode the image ({len(data)} bytes)")
@@ -162,12 +162,13 @@ def _decode_raw(raw, field: str, max_pixels: int) -> np.ndarray:
     if h == 0 or w == 0:
         raise InputError(f"{field}.height" if h == 0 else f"{field}.width", "must be > 0")
     _check_pixels(field, w, h, max_pixels)
-    if len(raw.data) != h * w * c:
+    data = raw.data  # read once: each read of a bytes field is a new bytes object
+    if len(data) != h * w * c:
         raise InputError(
             f"{field}.data",
-            f"{len(raw.data)} bytes do not match height*width*channels = {h}*{w}*{c} = {h * w * c}",
+            f"{len(data)} bytes do not match height*width*channels = {h}*{w}*{c} = {h * w * c}",
         )
-    return _pixels(raw.data, h, w, raw.format, field, max_pixels)
+    return _pixels(data, h, w, raw.format, field, max_pixels)
 
 
 def _pixels(data, h: int, w: int, fmt: int, field: str, max_pixels: int) -> np.ndarray:
