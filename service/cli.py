@@ -6,14 +6,44 @@ for ``--grace`` seconds and exits 0.  ``serve segment`` imports onnxruntime and 
 from __future__ import annotations
 
 import argparse
-import logging
 import signal
 import sys
 import threading
 
-from .config import ConfigError, ServiceConfig, read_token
+from .config import ConfigError, ServiceConfig, read_config_file, read_token
 
 DEFAULT_PORTS = {"segment": 50051, "autolabel": 50052}
+# ServiceConfig fields whose flag has another name (the rest: the same name, dashes for underscores).
+_FLAG_OF = {"max_message_bytes": "max_message_mb", "grace_s": "grace", "token": "token_file",
+            "reflection": "no_reflection", "kserve": "no_kserve", "crf": "no_crf"}
+
+
+class _Default:
+    """An option left at its default (so a --config file may set it; flags win)."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def __repr__(self) -> str:
+        return repr(self.value)
+
+
+def _mark_defaults(parser: argparse.ArgumentParser) -> None:
+    for action in parser._actions:
+        if action.option_strings and action.dest != "help" and not isinstance(action.default, _Default):
+            action.default = _Default(action.default)
+
+
+def _plain(args: argparse.Namespace) -> tuple[argparse.Namespace, set[str]]:
+    """(args with defaults unwrapped, the dests given on the command line)."""
+    out, given = argparse.Namespace(), set()
+    for k, v in vars(args).items():
+        if isinstance(v, _Default):
+            setattr(out, k, v.value)
+        else:
+            setattr(out, k, v)
+            given.add(k)
+    return out, given
 
 
 def _common(p: argparse.ArgumentParser, kind: str) -> None:
@@ -31,6 +61,15 @@ def _common(p: argparse.ArgumentParser, kind: str) -> None:
     p.add_argument("--token-file", help="require 'authorization: Bearer <token>' with the token in this "
                                         "file (else $ROADTRACE_TOKEN if set); health stays open")
     p.add_argument("--no-reflection", action="store_true", help="do not serve gRPC reflection")
+    p.add_argument("--max-streams", type=int, default=None,
+                   help="open streams at once (default workers // 2; always < --workers)")
+    p.add_argument("--stream-idle-s", type=float, default=d.stream_idle_s,
+                   help="end a stream that neither sends nor reads for this long, s")
+    p.add_argument("--metrics-port", type=int, default=None,
+                   help="serve Prometheus /metrics on this port of --host (default: off)")
+    p.add_argument("--config", help="a server config file (YAML/JSON, ServiceConfig setting names); "
+                                    "flags given on the command line win")
+    p.add_argument("--log-json", action="store_true", help="log one JSON object per line")
     p.add_argument("-v", "--verbose", action="store_true")
 
 
@@ -50,22 +89,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     al.add_argument("--components", nargs="+", default=list(ServiceConfig().components),
                     help="label components to fuse")
     al.add_argument("--no-crf", action="store_true", help="threshold the fused label at 0.5 instead of the CRF")
+    al.add_argument("--label-workers", type=int, default=ServiceConfig().label_workers,
+                    help="worker processes labelling frames (each loads the backbone once)")
     _common(al, "autolabel")
+    _mark_defaults(seg)
+    _mark_defaults(al)
 
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
+    """Defaults, then the --config file, then the flags given on the command line."""
+    args, given = _plain(args)
+    g = lambda name, default=None: getattr(args, name, default)  # noqa: E731
     kw = dict(
         host=args.host, port=args.port, workers=args.workers, max_concurrent_rpcs=args.max_concurrent_rpcs,
         max_message_bytes=int(args.max_message_mb * 2**20), grace_s=args.grace,
-        tls_cert=args.tls_cert, tls_key=args.tls_key, token=read_token(args.token_file),
-        reflection=not args.no_reflection,
+        tls_cert=args.tls_cert, tls_key=args.tls_key,
+        reflection=not args.no_reflection, max_streams=g("max_streams"),
+        stream_idle_s=g("stream_idle_s", ServiceConfig().stream_idle_s), metrics_port=g("metrics_port"),
+        log_json=bool(g("log_json", False)),
     )
     if args.service == "segment":
         kw.update(model=args.model, providers=tuple(args.providers), threads=args.threads,
                   kserve=not args.no_kserve, kserve_model_name=args.kserve_model_name)
     else:
         kw.update(params=args.params, features=args.features, components=tuple(args.components),
-                  crf=not args.no_crf)
+                  crf=not args.no_crf, label_workers=g("label_workers", ServiceConfig().label_workers))
+    token_file = args.token_file
+    if g("config"):
+        for key, value in read_config_file(args.config).items():
+            if _FLAG_OF.get(key, key) in given:
+                continue  # the command line wins
+            if key == "token_file":
+                token_file = value if "token_file" not in given else token_file
+            elif key in ("providers", "components") and isinstance(value, list):
+                kw[key] = tuple(value)
+            else:
+                kw[key] = value
+    kw["token"] = read_token(token_file)
     return ServiceConfig(**kw)
 
 
@@ -89,21 +149,22 @@ def serve_until_signal(running, grace: float) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from . import server
+    from . import logs, server
     from .model import ModelError
 
+    plain, _ = _plain(args)
     try:
         cfg = config_from_args(args)
-        if args.service == "segment":
+        logs.configure(bool(plain.verbose), cfg.log_json)
+        if plain.service == "segment":
             running = server.serve_segment(cfg)
         else:
             running = server.serve_autolabel(cfg)
     except (ConfigError, ModelError) as e:
-        print(f"roadtrace serve {args.service}: {e}", file=sys.stderr)
+        print(f"roadtrace serve {plain.service}: {e}", file=sys.stderr)
         return 2
     scheme = "TLS" if cfg.tls else "plaintext"
-    print(f"roadtrace serve {args.service}: listening on {running.address} ({scheme}; "
-          f"{', '.join(running.services)})", flush=True)
+    metrics = f"; metrics on port {running.metrics_port}" if running.metrics_port is not None else ""
+    print(f"roadtrace serve {plain.service}: listening on {running.address} ({scheme}; "
+          f"{', '.join(running.services)}{metrics})", flush=True)
     return serve_until_signal(running, cfg.grace_s)

@@ -70,7 +70,9 @@ class ServiceConfig:
     tls_cert: str | None = None  # PEM certificate chain; with tls_key enables TLS
     tls_key: str | None = None  # PEM private key
     token: str | None = dataclasses.field(default=None, repr=False)  # bearer token
-    reflection: bool = True  # gRPC server reflection
+    reflection: bool = True  # gRPC server reflection (grpc.reflection.v1 and v1alpha)
+    metrics_port: int | None = None  # Prometheus /metrics on this port of `host` (None: off; 0: any free port)
+    log_json: bool = False  # log records as one JSON object per line
     # --- input limits --------------------------------------------------------------------
     max_image_pixels: int = 4096 * 4096  # per image (decoded size)
     max_scan_points: int = 4_000_000  # per lidar scan
@@ -144,6 +146,7 @@ def _validate(cfg: ServiceConfig) -> None:
     _int(cfg, "max_batch_images", 1)
     _int(cfg, "threads", 0, 1024)
     _int(cfg, "max_streams", 1, optional=True)
+    _int(cfg, "metrics_port", 0, 65535, optional=True)
     _int(cfg, "label_workers", 1, 64)
     _int(cfg, "min_scan_rings", 1, 1024)
     if cfg.max_streams is not None and cfg.max_streams >= cfg.workers:
@@ -157,7 +160,7 @@ def _validate(cfg: ServiceConfig) -> None:
         math.isfinite(cfg.grace_s) and cfg.grace_s >= 0
     ):
         raise ConfigError(f"grace_s: must be a finite number >= 0, got {cfg.grace_s!r}")
-    for name in ("reflection", "kserve", "crf"):
+    for name in ("reflection", "kserve", "crf", "log_json"):
         if not isinstance(getattr(cfg, name), bool):
             raise ConfigError(f"{name}: expected true/false, got {getattr(cfg, name)!r}")
     for name in ("tls_cert", "tls_key", "model", "params", "features"):
@@ -196,3 +199,36 @@ def read_token(path: str | None) -> str | None:
             raise ConfigError(f"token_file: {path} is empty")
         return token
     return os.environ.get(TOKEN_ENV) or None
+
+
+def read_config_file(path: str) -> dict[str, Any]:
+    """A server config file (YAML, or JSON by its .json suffix): a flat mapping of ServiceConfig
+    settings by field name (``workers: 8``, ``max_image_pixels: 4000000``, ...), plus
+    ``token_file``.  Unknown keys are refused by name; values are checked as flags are."""
+    import json
+    from pathlib import Path
+
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise ConfigError(f"config: cannot read {path} ({e.strerror})") from None
+    try:
+        if p.suffix.lower() == ".json":
+            data = json.loads(text)
+        else:
+            import yaml
+
+            data = yaml.safe_load(text)
+    except Exception as e:  # yaml.YAMLError / json.JSONDecodeError
+        raise ConfigError(f"config: {path} is not valid {p.suffix.lstrip('.').upper() or 'YAML'}: {e}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config: {path} must hold a mapping of settings, got {type(data).__name__}")
+    known = {f.name for f in dataclasses.fields(ServiceConfig)} - {"token"} | {"token_file"}
+    for key in data:
+        if key not in known:
+            hint = " (put the token in a file and set token_file)" if key == "token" else ""
+            raise ConfigError(f"config.{key}: unknown setting in {path}{hint}")
+    return dict(data)

@@ -35,6 +35,8 @@ class Running:
         self._stopping = stopping
         self._stopped = threading.Event()
         self.limiters: list = []
+        self.metrics = None
+        self.metrics_port: int | None = None
 
     @property
     def address(self) -> str:
@@ -70,6 +72,8 @@ class Running:
                 close()
         for lim in self.limiters:
             lim.close()
+        if self.metrics is not None:
+            self.metrics.close()
         self._stopped.set()
 
     def wait(self, timeout: float | None = None) -> bool:
@@ -131,9 +135,52 @@ def reflection_pool(service_names: list[str]):
         added.add(fd.name)
 
     for name in service_names:
+        if name == REFLECTION_V1:
+            continue
         src = protos.kserve_pool() if name.startswith("inference.") else default
         add(src.FindServiceByName(name).file)
+    if REFLECTION_V1 in service_names:
+        pool.AddSerializedFile(_reflection_v1_file())
     return pool
+
+
+REFLECTION_V1 = "grpc.reflection.v1.ServerReflection"
+
+
+def _reflection_v1_file() -> bytes:
+    """grpc/reflection/v1/reflection.proto: v1alpha's file under the v1 package (the two are
+    the same protocol on the wire: same messages, same field numbers)."""
+    from google.protobuf import descriptor_pb2
+    from grpc_reflection.v1alpha import reflection_pb2
+
+    fdp = descriptor_pb2.FileDescriptorProto()
+    reflection_pb2.DESCRIPTOR.CopyToProto(fdp)
+    fdp.name, fdp.package = "grpc/reflection/v1/reflection.proto", "grpc.reflection.v1"
+    old, new = ".grpc.reflection.v1alpha.", ".grpc.reflection.v1."
+    def rename(msgs) -> None:
+        for msg in msgs:
+            for f in msg.field:
+                if f.type_name:
+                    f.type_name = f.type_name.replace(old, new)
+            rename(msg.nested_type)
+
+    rename(fdp.message_type)
+    for svc in fdp.service:
+        for m in svc.method:
+            m.input_type, m.output_type = m.input_type.replace(old, new), m.output_type.replace(old, new)
+    return fdp.SerializeToString()
+
+
+def _add_reflection(server: grpc.Server, served: list[str]) -> None:
+    """Serve grpc.reflection.v1alpha and grpc.reflection.v1 (one servicer, both method paths)."""
+    from grpc_reflection.v1alpha import reflection, reflection_pb2
+
+    servicer = reflection.ReflectionServicer(served, pool=reflection_pool(served))
+    method = grpc.stream_stream_rpc_method_handler(
+        servicer.ServerReflectionInfo, request_deserializer=reflection_pb2.ServerReflectionRequest.FromString,
+        response_serializer=reflection_pb2.ServerReflectionResponse.SerializeToString)
+    for name in (reflection.SERVICE_NAME, REFLECTION_V1):
+        server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(name, {"ServerReflectionInfo": method}),))
 
 
 # ---------------------------------------------------------------------------- building
@@ -169,7 +216,15 @@ def start(config: ServiceConfig, register: list[Callable[[grpc.Server, threading
     ]
     from .rpc import MalformedInterceptor, StreamLimiter
 
-    interceptors = [TokenInterceptor(config.token)] if config.token else []
+    metrics = None
+    interceptors = []
+    if config.metrics_port is not None:
+        from .metrics import Metrics, MetricsInterceptor
+
+        metrics = Metrics()
+        interceptors.append(MetricsInterceptor(metrics))  # outermost: counts refused calls too
+    if config.token:
+        interceptors.append(TokenInterceptor(config.token))
     interceptors.append(MalformedInterceptor())
     creds = None
     if config.tls:
@@ -192,16 +247,18 @@ def start(config: ServiceConfig, register: list[Callable[[grpc.Server, threading
             servicer.streams = limiter
         if hasattr(servicer, "shm"):
             servicer.shm = regions
+        if metrics is not None and getattr(servicer, "model_stats", None) is not None:
+            servicer.model_stats.on_run = metrics.observe_model
     hs = health.HealthServicer(experimental_non_blocking=True)
     health_pb2_grpc.add_HealthServicer_to_server(hs, server)
-    for name in ["", *names]:
-        hs.set(name, health_pb2.HealthCheckResponse.SERVING)
     served = [*names, HEALTH]
     if config.reflection:
         from grpc_reflection.v1alpha import reflection
 
-        served.append(reflection.SERVICE_NAME)
-        reflection.enable_server_reflection(served, server, pool=reflection_pool(served))
+        served += [REFLECTION_V1, reflection.SERVICE_NAME]
+        _add_reflection(server, served)
+    for name in ["", *served]:  # health answers for every service this server serves
+        hs.set(name, health_pb2.HealthCheckResponse.SERVING)
     host = config.host if ":" not in config.host or config.host.startswith("[") else f"[{config.host}]"
     address = f"{host}:{config.port}"
     try:
@@ -213,6 +270,14 @@ def start(config: ServiceConfig, register: list[Callable[[grpc.Server, threading
     server.start()
     running = Running(server, port, config, hs, served, servicers, stopping)
     running.limiters.append(limiter)
+    running.metrics = metrics
+    if metrics is not None:
+        try:
+            running.metrics_port = metrics.serve(config.host, config.metrics_port)
+        except OSError as e:
+            server.stop(0)
+            raise ConfigError(f"metrics_port: cannot bind {config.host}:{config.metrics_port} ({e.strerror})") from None
+        log.info("Prometheus metrics on http://%s/metrics", _join(config.host, running.metrics_port))
     log.info("serving %s on %s (%s)", ", ".join(names), running.address, "TLS" if creds else "plaintext")
     if not is_loopback(config.host) and not creds and not config.token:
         log.warning("%s is reachable from other hosts with neither TLS nor a token: anyone who can "

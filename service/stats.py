@@ -30,6 +30,7 @@ class ModelStats:
         self.inference_count = 0
         self.execution_count = 0
         self.last_inference_ms = 0
+        self.on_run = None  # optional (images, model seconds) -> None: the Prometheus histogram
 
     def success(self, batch: int, t_start: int, t_input: int, t_infer: int, t_output: int, t_end: int) -> None:
         """Record a served request from its perf_counter_ns() marks: handler start, input
@@ -48,6 +49,8 @@ class ModelStats:
             self.inference_count += batch
             self.execution_count += 1
             self.last_inference_ms = int(time.time() * 1000)
+        if self.on_run is not None:
+            self.on_run(batch, max(0, t_output - t_infer) / 1e9)
 
     def fail(self, t_start: int, t_end: int) -> None:
         with self._lock:
