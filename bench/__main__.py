@@ -83,6 +83,10 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
                         f"{v['ratio_p50']:.2f} / {v['ratio_p99']:.2f} x ({d['p50_ms']:.1f} / {d['p99_ms']:.1f} ms)"))
         for c, rps in svc["throughput_rps"].items():
             out.append((f"service throughput, {c} client(s)", f"{rps:.0f} req/s", ""))
+        for k, v in svc.get("server_side_overhead_ms", {}).items():
+            out.append((f"service {k}: in the server, outside session.run", f"{v:.2f} ms", "(ModelStatistics)"))
+        if "direct_8_threads_rps" in svc:
+            out.append(("session.run throughput, 8 threads", f"{svc['direct_8_threads_rps']:.0f} req/s", ""))
         for k, t in svc.get("targets", {}).items():
             out.append((f"service target {k}", f"{t['value']:.2f}", t["target"]))
         m = svc["server_rss_kib"]

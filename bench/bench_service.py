@@ -89,24 +89,35 @@ def _start_server(model: Path, threads: int, workers: int):
     return proc, line.split("listening on ")[1].split()[0]
 
 
-def _throughput(target: str, img: np.ndarray, clients: int, seconds: float) -> float:
+def _throughput(target: str, img: np.ndarray, clients: int, seconds: float, shm: bool = False) -> float:
+    """Requests/s of ``clients`` concurrent clients (each its own channel): raw RGB8 in and raw
+    mask out, or (``shm``) each through its own shared-memory region."""
     from roadtrace.service.client import SegmentClient, segment_request
 
     counts = [0] * clients
     errors: list[str] = []
-    req = segment_request(img, raw_mask=True)
     barrier = threading.Barrier(clients + 1)
     box = {}
 
     def worker(k: int) -> None:
         with SegmentClient(target, timeout=30) as c:
-            c.stub.Segment(req)  # connect before the clock matters
-            barrier.wait()
-            box["go"].wait()
-            stop = box["stop"]
-            while time.perf_counter() < stop:
-                c.stub.Segment(req)
-                counts[k] += 1
+            if shm:
+                session = c.shared_memory(*img.shape[:2])
+                session.image[...] = img
+                req = session.request
+            else:
+                req = segment_request(img, raw_mask=True)
+            try:
+                c.stub.Segment(req)  # connect before the clock matters
+                barrier.wait()
+                box["go"].wait()
+                stop = box["stop"]
+                while time.perf_counter() < stop:
+                    c.stub.Segment(req)
+                    counts[k] += 1
+            finally:
+                if shm:
+                    session.close()
 
     return _run_threads(worker, clients, seconds, counts, errors, barrier, box)
 
@@ -154,6 +165,25 @@ def _run_threads(worker, n, seconds, counts, errors, barrier, box) -> float:
     if errors:
         raise RuntimeError(f"{len(errors)} errors, first: {errors[0]}")
     return sum(counts) / (time.perf_counter() - t0)
+
+
+def _server_overhead(target: str, call, n: int = 20) -> float:
+    """Mean ms per request the server spends outside session.run, from its own ModelStatistics
+    (KServe, as Triton reports them): what the request path costs inside the server, apart
+    from the transport and the scheduling of a loaded machine."""
+    import tritonclient.grpc as tc
+
+    def snap(t):
+        s = t.get_inference_statistics("road_segmentation", as_json=True)["model_stats"][0]["inference_stats"]
+        ns = {k: int(s.get(k, {}).get("ns", 0)) for k in ("success", "compute_infer")}
+        return ns, int(s.get("success", {}).get("count", 0))
+
+    with tc.InferenceServerClient(target) as t:
+        a, na = snap(t)
+        for _ in range(n):
+            call()
+        b, nb = snap(t)
+    return ((b["success"] - a["success"]) - (b["compute_infer"] - a["compute_infer"])) / max(1, nb - na) / 1e6
 
 
 def lraspp_model(path: Path, h: int = 400, w: int = 1224) -> Path | None:
@@ -253,8 +283,12 @@ def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, m
                 "segment_shm": via_shm,
                 "segment_png": lambda: c.stub.Segment(png_req, timeout=30),
             }, latency_n)
-            tput = {str(k): _throughput(target, img, k, throughput_s) for k in (1, 2, 4, 8)}
+            server_side = {"segment_raw": _server_overhead(target, lambda: c.stub.Segment(raw_req, timeout=30)),
+                           "segment_shm": _server_overhead(target, via_shm),
+                           "segment_png": _server_overhead(target, lambda: c.stub.Segment(png_req, timeout=30))}
             direct8 = _direct_throughput(sess, img, 8, throughput_s)
+            tput = {str(k): _throughput(target, img, k, throughput_s) for k in (1, 2, 4, 8)}
+            tput["8 shm"] = _throughput(target, img, 8, throughput_s, shm=True)
             rss_before = rss_kib(proc.pid)
             for _ in range(memory_n):
                 c.stub.Segment(raw_req, timeout=30)
@@ -271,6 +305,7 @@ def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, m
         "shm_overhead_p50_ms": (summary["segment_shm"]["p50_ms"] - d50, "<= 1 ms"),
         "png_ratio_p50": (summary["segment_png"]["ratio_p50"], "<= 1.3x"),
         "clients8_vs_direct8_threads": (tput["8"] / direct8, ">= 0.90"),
+        "clients8_shm_vs_direct8_threads": (tput["8 shm"] / direct8, ">= 0.90"),
     }
     lr = None
     if lraspp:
@@ -283,7 +318,8 @@ def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, m
         "model": f"generated contract model {h}x{w}" if generated else str(model),
         "input": [h, w], "onnxruntime_threads": threads, "cpu_count": os.cpu_count(),
         "platform": platform.platform(), "onnxruntime": ort.__version__,
-        "latency": summary, "throughput_rps": tput, "direct_8_threads_rps": direct8, "lraspp": lr,
+        "latency": summary, "server_side_overhead_ms": server_side, "throughput_rps": tput,
+        "direct_8_threads_rps": direct8, "lraspp": lr,
         "targets": {k: {"value": v, "target": t} for k, (v, t) in targets.items()},
         "server_rss_kib": {"before": rss_before, "after": rss_after, "requests": memory_n,
                            "growth": rss_after - rss_before},
@@ -329,7 +365,9 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in r["latency"].items():
         ratio = f"{v.get('ratio_p50', 1):>8.2f}{v.get('ratio_p99', 1):>8.2f}"
         print(f"{k:<22}{v['p50_ms']:>9.2f}{v['p99_ms']:>9.2f}{ratio}")
-    print("throughput (raw RGB8 in, raw mask out): " +
+    print("inside the server, outside session.run (its ModelStatistics), mean ms per request: " +
+          ", ".join(f"{k} {v:.2f}" for k, v in r["server_side_overhead_ms"].items()))
+    print("throughput (raw RGB8 in, raw mask out; '8 shm': through shared memory): " +
           ", ".join(f"{k} client(s) {v:.0f} req/s" for k, v in r["throughput_rps"].items()) +
           f"; 8 threads calling session.run: {r['direct_8_threads_rps']:.0f} req/s")
     if r["lraspp"]:

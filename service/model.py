@@ -88,7 +88,12 @@ def _trained_on(raw: str | None) -> tuple[str, ...]:
 class Segmenter:
     """An onnxruntime session for a contract model plus the pre/post-processing around it."""
 
-    def __init__(self, path: str | Path, providers=("CPUExecutionProvider",), threads: int = 0):
+    def __init__(self, path: str | Path, providers=("CPUExecutionProvider",), threads: int = 0,
+                 spin: bool = False):
+        """``threads``: intra-op threads (0: onnxruntime's choice, one per core).  ``spin``:
+        let idle intra-op threads busy-wait for work (onnxruntime's default).  Off here: in a
+        server, spinning pool threads take the cores the gRPC threads and the other calls'
+        runs need, and between requests they burn a core for nothing."""
         import onnxruntime as ort
 
         path = Path(path)
@@ -102,6 +107,8 @@ class Segmenter:
         if threads:
             so.intra_op_num_threads = int(threads)
             so.inter_op_num_threads = 1
+        so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
+        so.add_session_config_entry("session.inter_op.allow_spinning", "1" if spin else "0")
         try:
             self.session = ort.InferenceSession(str(path), so, providers=list(providers))
         except Exception as e:  # onnxruntime raises its own exception types
