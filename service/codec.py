@@ -109,9 +109,11 @@ def image_size(msg, field: str = "image", max_pixels: int = 4096 * 4096) -> tupl
     return w, h
 
 
-def decode_image(msg, field: str = "image", max_pixels: int = 4096 * 4096, shm=None) -> np.ndarray:
+def decode_image(msg, field: str = "image", max_pixels: int = 4096 * 4096, shm=None,
+                 raw_data=None) -> np.ndarray:
     """An ``Image`` message -> (H, W, 3) uint8 RGB (a raw RGB8 image: a view of the message
-    bytes, or of the shared memory for a ``shm`` image; ``shm``: the server's shm.Registry)."""
+    bytes, or of the shared memory for a ``shm`` image; ``shm``: the server's shm.Registry;
+    ``raw_data``: the raw pixels when the parser kept them out of the message)."""
     kind = msg.WhichOneof("source") if msg is not None else None
     if kind is None:
         raise InputError(field, "missing (set encoded or raw)")
@@ -129,7 +131,7 @@ def decode_image(msg, field: str = "image", max_pixels: int = 4096 * 4096, shm=N
             raise InputError(f"{f}.ref.byte_size", f"{size} bytes do not match height*width*channels = {need}")
         data = shm.view(m.ref.region, int(m.ref.offset), need, f"{f}.ref")
         return _pixels(data, int(m.height), int(m.width), m.format, f, max_pixels)
-    return _decode_raw(msg.raw, f"{field}.raw", max_pixels)
+    return _decode_raw(msg.raw, f"{field}.raw", max_pixels, raw_data)
 
 
 def _encoded_size(data: bytes, field: str, max_pixels: int) -> tuple[int, int]:
@@ -155,14 +157,15 @@ def _decode_encoded(data: bytes, field: str, max_pixels: int) -> np.ndarray:
     return img if _IMREAD_RGB else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def _decode_raw(raw, field: str, max_pixels: int) -> np.ndarray:
+def _decode_raw(raw, field: str, max_pixels: int, data=None) -> np.ndarray:
     if raw.format not in _CHANNELS:
         raise InputError(f"{field}.format", "must be RGB8, BGR8 or GRAY8")
     h, w, c = int(raw.height), int(raw.width), _CHANNELS[raw.format]
     if h == 0 or w == 0:
         raise InputError(f"{field}.height" if h == 0 else f"{field}.width", "must be > 0")
     _check_pixels(field, w, h, max_pixels)
-    data = raw.data  # read once: each read of a bytes field is a new bytes object
+    if data is None:
+        data = raw.data  # read once: each read of a bytes field is a new bytes object
     if len(data) != h * w * c:
         raise InputError(
             f"{field}.data",

@@ -312,24 +312,6 @@ def _shm_ref(params, field: str):
 
 def add_to_server(servicer: KServeServicer, server: grpc.Server) -> str:
     """Register every method of the proto's service that the servicer implements."""
-    pool = protos.kserve_pool()
-    from google.protobuf import message_factory
+    from .rpc import add_service
 
-    handlers = {}
-    for method in protos.kserve_service_descriptor().methods:
-        fn = getattr(servicer, method.name, None)
-        if fn is None:
-            continue
-        req_cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(method.input_type.full_name))
-        resp_cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(method.output_type.full_name))
-        kinds = {
-            (False, False): grpc.unary_unary_rpc_method_handler,
-            (True, True): grpc.stream_stream_rpc_method_handler,
-            (False, True): grpc.unary_stream_rpc_method_handler,
-            (True, False): grpc.stream_unary_rpc_method_handler,
-        }
-        make = kinds[(method.client_streaming, method.server_streaming)]
-        handlers[method.name] = make(fn, request_deserializer=req_cls.FromString,
-                                     response_serializer=resp_cls.SerializeToString)
-    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
-    return SERVICE_NAME
+    return add_service(server, protos.kserve_service_descriptor(), servicer)

@@ -166,7 +166,7 @@ class Malformed:
 def _safe(deserializer):
     if deserializer is None:
         return None
-    owner = getattr(deserializer, "__self__", None)
+    owner = getattr(deserializer, "message_class", None) or getattr(deserializer, "__self__", None)
     name = owner.DESCRIPTOR.full_name if owner is not None and hasattr(owner, "DESCRIPTOR") else "the request"
 
     def parse(data):
@@ -217,3 +217,69 @@ class MalformedInterceptor(grpc.ServerInterceptor):
 
         make = grpc.stream_unary_rpc_method_handler if handler.stream_unary else grpc.stream_stream_rpc_method_handler
         return make(streaming, request_deserializer=de, response_serializer=ser)
+
+
+# ---------------------------------------------------------------------------- registering
+def add_service(server: grpc.Server, service, servicer, pool=None, deserializers: dict | None = None) -> str:
+    """Register every method of ``service`` (a ServiceDescriptor) that ``servicer`` implements;
+    ``deserializers``: method name -> a request parser replacing the message's FromString."""
+    from google.protobuf import message_factory
+
+    kinds = {
+        (False, False): grpc.unary_unary_rpc_method_handler,
+        (True, True): grpc.stream_stream_rpc_method_handler,
+        (False, True): grpc.unary_stream_rpc_method_handler,
+        (True, False): grpc.stream_unary_rpc_method_handler,
+    }
+    handlers = {}
+    for method in service.methods:
+        fn = getattr(servicer, method.name, None)
+        if fn is None:
+            continue
+        req_cls = message_factory.GetMessageClass(method.input_type)
+        resp_cls = message_factory.GetMessageClass(method.output_type)
+        de = (deserializers or {}).get(method.name, req_cls.FromString)
+        make = kinds[(method.client_streaming, method.server_streaming)]
+        handlers[method.name] = make(fn, request_deserializer=de, response_serializer=resp_cls.SerializeToString)
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(service.full_name, handlers),))
+    return service.full_name
+
+
+# ---------------------------------------------------------------------------- zero-copy parsing
+def _varint(buf, i: int) -> tuple[int, int]:
+    shift = result = 0
+    while True:
+        b = buf[i]
+        i += 1
+        result |= (b & 0x7F) << shift
+        if b < 0x80:
+            return result, i
+        shift += 7
+        if shift > 63:
+            raise ValueError("varint too long")
+
+
+def wire_fields(buf, start: int, end: int) -> list[tuple[int, int, int, int, int]]:
+    """The fields of a serialized message in buf[start:end]: (number, wire type, tag start,
+    value start, value end).  Length-delimited values are skipped, not read."""
+    out, i = [], start
+    while i < end:
+        t0 = i
+        key, i = _varint(buf, i)
+        num, wt = key >> 3, key & 7
+        if wt == 0:
+            _, j = _varint(buf, i)
+        elif wt == 2:
+            n, i = _varint(buf, i)
+            j = i + n
+        elif wt == 1:
+            j = i + 8
+        elif wt == 5:
+            j = i + 4
+        else:
+            raise ValueError(f"wire type {wt}")
+        if j > end:
+            raise ValueError("truncated")
+        out.append((num, wt, t0, i, j))
+        i = j
+    return out

@@ -13,13 +13,72 @@ from .stats import ModelStats, Timer
 from .codec import InputError
 from .config import ServiceConfig
 from .model import Segmenter
-from .rpc import Stats, StreamLimiter, abort_input, check_deadline, check_id, enum_value
+from .rpc import Stats, StreamLimiter, abort_input, add_service, check_deadline, check_id, enum_value, wire_fields
 
 pb = protos.load("segmentation_pb2")
 pb_grpc = protos.load("segmentation_pb2_grpc")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["RoadSegmentation"].full_name
 _ENCODINGS = (codec.MASK_ENCODING_PNG, codec.MASK_ENCODING_RAW)
 log = logging.getLogger(__name__)
+
+
+class RequestWithPixels:
+    """A SegmentRequest parsed without its raw pixels, and the pixels as a view of the bytes
+    gRPC received: the image is never copied (the message parser would copy it twice)."""
+
+    __slots__ = ("msg", "pixels")
+
+    def __init__(self, msg, pixels: memoryview):
+        self.msg, self.pixels = msg, pixels
+
+
+_FAST_MIN_BYTES = 64 * 1024  # below this a copy costs less than the scan
+
+
+def _parse_fast(data: bytes) -> RequestWithPixels | None:
+    """The zero-copy parse of a request with a raw image; None where it does not apply (a
+    small or unusual message: repeated fields, other image kinds), which the message parser
+    then handles with the full protobuf semantics."""
+    if len(data) < _FAST_MIN_BYTES:
+        return None
+    top = wire_fields(data, 0, len(data))
+    nums = [f[0] for f in top]
+    if len(set(nums)) != len(nums) or 1 not in nums or top[nums.index(1)][1] != 2:
+        return None
+    img = top[nums.index(1)]
+    sub = wire_fields(data, img[3], img[4])
+    if len(sub) != 1 or sub[0][0] != 2 or sub[0][1] != 2:
+        return None
+    raw = wire_fields(data, sub[0][3], sub[0][4])
+    rn = [f[0] for f in raw]
+    if len(set(rn)) != len(rn) or 4 not in rn or raw[rn.index(4)][1] != 2:
+        return None
+    d = raw[rn.index(4)]
+    mv = memoryview(data)
+    msg = pb.SegmentRequest.FromString(b"".join(mv[f[2]:f[4]] for f in top if f[0] != 1))
+    msg.image.raw.SetInParent()
+    msg.image.raw.MergeFromString(b"".join(mv[f[2]:f[4]] for f in raw if f[0] != 4))
+    return RequestWithPixels(msg, mv[d[3]:d[4]])
+
+
+class _RequestParser:
+    message_class = pb.SegmentRequest  # named in the error when the bytes do not parse
+
+    def __call__(self, data: bytes):
+        try:
+            fast = _parse_fast(data)
+        except (ValueError, IndexError):
+            fast = None  # malformed: the message parser says how
+        return fast if fast is not None else pb.SegmentRequest.FromString(data)
+
+
+parse_request = _RequestParser()
+
+
+def _unwrap(request):
+    if isinstance(request, RequestWithPixels):
+        return request.msg, request.pixels
+    return request, None
 
 
 class SegmentServicer(pb_grpc.RoadSegmentationServicer):
@@ -36,17 +95,18 @@ class SegmentServicer(pb_grpc.RoadSegmentationServicer):
         self.shm = shm_mod.Registry()  # the server's (shared with KServe) replaces it
 
     # ------------------------------------------------------------------------ one image
-    def _segment(self, req, context, index: int = 0):
+    def _segment(self, request, context, index: int = 0):
         timer = Timer(self.model_stats)
+        req, pixels = _unwrap(request)
         try:
-            resp = self._segment_timed(req, context, index, timer)
+            resp = self._segment_timed(req, context, index, timer, pixels)
         except BaseException:
             timer.done(False)
             raise
         timer.done(True)
         return resp
 
-    def _segment_timed(self, req, context, index: int, timer: Timer):
+    def _segment_timed(self, req, context, index: int, timer: Timer, pixels=None):
         enum_value(req.mask_encoding, _ENCODINGS, "mask_encoding")
         check_id(req.id)
         cfg = self.config
@@ -61,7 +121,7 @@ class SegmentServicer(pb_grpc.RoadSegmentationServicer):
                                 cfg.max_message_bytes, mask=mask_out is None)
         check_deadline(context, "decoding the image")
         timer.mark("input")
-        img = codec.decode_image(req.image, "image", cfg.max_image_pixels, shm=self.shm)
+        img = codec.decode_image(req.image, "image", cfg.max_image_pixels, shm=self.shm, raw_data=pixels)
         if self.before_run is not None:
             self.before_run()
         check_deadline(context, "running the model")
@@ -110,7 +170,7 @@ class SegmentServicer(pb_grpc.RoadSegmentationServicer):
                 except InputError as e:
                     self.stats.add("rejected")
                     resp = pb.SegmentResponse(
-                        id=req.id[:256], index=i,
+                        id=_unwrap(req)[0].id[:256], index=i,
                         error=pb.Error(code=e.code.value[0], message=f"requests[{i}].{e}"),
                     )
                 yield slot.out(resp)
@@ -142,5 +202,6 @@ class SegmentServicer(pb_grpc.RoadSegmentationServicer):
 
 
 def add_to_server(servicer: SegmentServicer, server: grpc.Server) -> str:
-    pb_grpc.add_RoadSegmentationServicer_to_server(servicer, server)
-    return SERVICE_NAME
+    """The generated registration, with the zero-copy parser for Segment and SegmentStream."""
+    return add_service(server, pb.DESCRIPTOR.services_by_name["RoadSegmentation"], servicer,
+                       deserializers={"Segment": parse_request, "SegmentStream": parse_request})

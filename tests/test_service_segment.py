@@ -217,3 +217,33 @@ def test_client_cli_segment_writes_masks(tmp_path, segmenter, capsys):
         assert rc == 1 and "bad.jpg: INVALID_ARGUMENT: requests[1].image.encoded" in capsys.readouterr().err
     finally:
         running.stop(grace=0)
+
+
+def test_zero_copy_parser_agrees_with_the_message_parser(seg_server, segmenter):
+    from roadtrace.service.segment import RequestWithPixels, parse_request, pb
+
+    big = image(7, 200, 160)  # 96 KB of pixels: the zero-copy path
+    cases = [segment_request(big, id="a", raw_mask=True, probability=True),
+             segment_request(big[:, :, ::-1].copy()),
+             segment_request(image(8, 400, 200)[:, :, 0].copy(), id="gray")]
+    cases[1].image.raw.format = 2  # BGR8
+    for req in cases:
+        data = req.SerializeToString()
+        got = parse_request(data)
+        assert isinstance(got, RequestWithPixels)
+        assert bytes(got.pixels) == req.image.raw.data
+        rebuilt = pb.SegmentRequest()
+        rebuilt.CopyFrom(got.msg)
+        rebuilt.image.raw.data = bytes(got.pixels)
+        assert rebuilt == req
+    small = segment_request(image(0))  # small, or unusual: the message parser
+    assert not isinstance(parse_request(small.SerializeToString()), RequestWithPixels)
+    twice = cases[0].SerializeToString() + segment_request(big, id="b").SerializeToString()
+    assert parse_request(twice) == pb.SegmentRequest.FromString(twice)  # last one wins, as protobuf says
+    with SegmentClient(seg_server.target, timeout=10) as c:
+        r = c.segment(big, raw_mask=True, probability=True)
+        want_p, want_m, _ = segmenter.segment([big])
+        assert np.array_equal(r.mask, want_m[0])
+        np.testing.assert_allclose(r.probability, want_p[0], atol=1e-6)
+        bgr = c.stub.Segment(cases[1])
+        assert np.array_equal(codec.read_mask(bgr.mask), want_m[0])
