@@ -295,7 +295,8 @@ def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, m
             rss_after = rss_kib(proc.pid)
     finally:
         _stop(proc)
-    summary = {k: {"p50_ms": _pct(v, 50), "p99_ms": _pct(v, 99), "n": len(v)} for k, v in lat.items()}
+    summary = {k: {"p50_ms": _pct(v, 50), "p99_ms": _pct(v, 99), "min_ms": min(v), "n": len(v)}
+               for k, v in lat.items()}
     d50, d99 = summary["direct_session_run"]["p50_ms"], summary["direct_session_run"]["p99_ms"]
     for k in ("segment_raw", "segment_shm", "segment_png"):
         summary[k]["ratio_p50"] = summary[k]["p50_ms"] / d50
@@ -303,6 +304,10 @@ def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, m
     targets = {
         "raw_overhead_p50_ms": (summary["segment_raw"]["p50_ms"] - d50, "<= 2 ms"),
         "shm_overhead_p50_ms": (summary["segment_shm"]["p50_ms"] - d50, "<= 1 ms"),
+        # best of n: what the path costs when no other process takes the cores in between
+        "raw_overhead_min_ms": (summary["segment_raw"]["min_ms"] - summary["direct_session_run"]["min_ms"], "<= 2 ms"),
+        "shm_overhead_min_ms": (summary["segment_shm"]["min_ms"] - summary["direct_session_run"]["min_ms"], "<= 1 ms"),
+        "png_ratio_min": (summary["segment_png"]["min_ms"] / summary["direct_session_run"]["min_ms"], "<= 1.3x"),
         "png_ratio_p50": (summary["segment_png"]["ratio_p50"], "<= 1.3x"),
         "clients8_vs_direct8_threads": (tput["8"] / direct8, ">= 0.90"),
         "clients8_shm_vs_direct8_threads": (tput["8 shm"] / direct8, ">= 0.90"),
@@ -313,6 +318,7 @@ def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, m
         if lr_path is not None:
             lr = _lraspp(lr_path, threads, max(10, latency_n // 4))
             targets["lraspp_ratio_p50"] = (lr["ratio_p50"], "<= 1.05x")
+            targets["lraspp_ratio_min"] = (lr["ratio_min"], "<= 1.05x")
     tmp.cleanup()
     return {
         "model": f"generated contract model {h}x{w}" if generated else str(model),
@@ -343,7 +349,8 @@ def _lraspp(model: Path, threads: int, n: int) -> dict:
     finally:
         _stop(proc)
     d, s = _pct(lat["direct_session_run"], 50), _pct(lat["segment_raw"], 50)
-    return {"model": str(model), "direct_p50_ms": d, "segment_raw_p50_ms": s, "ratio_p50": s / d, "n": n}
+    return {"model": str(model), "direct_p50_ms": d, "segment_raw_p50_ms": s, "ratio_p50": s / d, "n": n,
+            "ratio_min": min(lat["segment_raw"]) / min(lat["direct_session_run"])}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -361,10 +368,10 @@ def main(argv: list[str] | None = None) -> int:
             lraspp=False if a.no_lraspp else (a.lraspp or True))
     print(f"model: {r['model']}  ({r['cpu_count']} CPUs, onnxruntime {r['onnxruntime']}, "
           f"{r['onnxruntime_threads']} intra-op thread(s))")
-    print(f"{'latency':<22}{'p50 ms':>9}{'p99 ms':>9}{'x p50':>8}{'x p99':>8}")
+    print(f"{'latency':<22}{'min ms':>9}{'p50 ms':>9}{'p99 ms':>9}{'x p50':>8}{'x p99':>8}")
     for k, v in r["latency"].items():
         ratio = f"{v.get('ratio_p50', 1):>8.2f}{v.get('ratio_p99', 1):>8.2f}"
-        print(f"{k:<22}{v['p50_ms']:>9.2f}{v['p99_ms']:>9.2f}{ratio}")
+        print(f"{k:<22}{v['min_ms']:>9.2f}{v['p50_ms']:>9.2f}{v['p99_ms']:>9.2f}{ratio}")
     print("inside the server, outside session.run (its ModelStatistics), mean ms per request: " +
           ", ".join(f"{k} {v:.2f}" for k, v in r["server_side_overhead_ms"].items()))
     print("throughput (raw RGB8 in, raw mask out; '8 shm': through shared memory): " +
