@@ -7,9 +7,15 @@ message objects by field name only, so it imports no generated code.
 """
 from __future__ import annotations
 
+import os
 import struct
 
-import cv2
+# OpenCV's own cap on what its decoders allocate, read at the first decode: a second line
+# behind the header check (a file whose header lies).  An operator's setting is kept.
+DECODER_MAX_PIXELS = int(os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(2**26)))
+
+import cv2  # noqa: E402
+import grpc
 import numpy as np
 
 from roadtrace.core import atomic
@@ -21,6 +27,12 @@ MASK_ENCODING_PNG, MASK_ENCODING_RAW = 0, 1
 RING_TYPE_INT32, RING_TYPE_UINT16 = 0, 1
 _CHANNELS = {PIXEL_FORMAT_RGB8: 3, PIXEL_FORMAT_BGR8: 3, PIXEL_FORMAT_GRAY8: 1}
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", 0)  # OpenCV >= 4.10 decodes straight to RGB
+# Binary masks: no row filter + run-length deflate is ~4x faster than the defaults and smaller.
+_MASK_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+if hasattr(cv2, "IMWRITE_PNG_FILTER"):
+    _MASK_PNG += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+                  cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
@@ -32,28 +44,40 @@ class TooLarge(InputError):
 
 # --------------------------------------------------------------------------- images in
 def encoded_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from a PNG or JPEG header without decoding; None if not found."""
+    """(width, height) from a PNG or JPEG header without decoding; None if not found.
+
+    JPEG: walks the markers as libjpeg does, skipping stray bytes between segments (a
+    decoder accepts them, so the header check must too) up to the first frame header.
+    """
     if data[:8] == _PNG_MAGIC and len(data) >= 24 and data[12:16] == b"IHDR":
         w, h = struct.unpack(">II", data[16:24])
         return int(w), int(h)
     if data[:2] == b"\xff\xd8":
         i, n = 2, len(data)
         while i + 4 <= n:
-            if data[i] != 0xFF:
-                return None
+            if data[i] != 0xFF:  # garbage before a marker: libjpeg skips to the next 0xFF
+                j = data.find(b"\xff", i)
+                if j < 0:
+                    return None
+                i = j
+                continue
             marker = data[i + 1]
             if marker == 0xFF:  # fill byte
                 i += 1
                 continue
-            if marker in (0x01, 0xD8) or 0xD0 <= marker <= 0xD7:
+            if marker in (0x00, 0x01, 0xD8) or 0xD0 <= marker <= 0xD7:
                 i += 2
                 continue
-            if marker in _JPEG_SOF and i + 9 <= n:
+            if marker in _JPEG_SOF:
+                if i + 9 > n:
+                    return None
                 h, w = struct.unpack(">HH", data[i + 5 : i + 9])
                 return int(w), int(h)
-            if marker == 0xDA:  # start of scan before any frame header
+            if marker in (0xDA, 0xD9):  # scan or end of image before any frame header
                 return None
             (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+            if length < 2:
+                return None
             i += 2 + length
     return None
 
@@ -63,51 +87,123 @@ def _check_pixels(field: str, w: int, h: int, max_pixels: int) -> None:
         raise TooLarge(field, f"{w}x{h} = {w * h} pixels exceeds max_image_pixels = {max_pixels}")
 
 
-def decode_image(msg, field: str = "image", max_pixels: int = 4096 * 4096) -> np.ndarray:
-    """An ``Image`` message -> (H, W, 3) uint8 RGB."""
+def image_size(msg, field: str = "image", max_pixels: int = 4096 * 4096) -> tuple[int, int]:
+    """(width, height) of an ``Image`` message from its header / fields, before any decoding."""
     kind = msg.WhichOneof("source") if msg is not None else None
     if kind is None:
         raise InputError(field, "missing (set encoded or raw)")
     if kind == "encoded":
-        return _decode_encoded(bytes(msg.encoded), f"{field}.encoded", max_pixels)
-    return _decode_raw(msg.raw, f"{field}.raw", max_pixels)
+        return _encoded_size(msg.encoded, f"{field}.encoded", max_pixels)
+    raw, field = (msg.raw, f"{field}.raw") if kind == "raw" else (msg.shm, f"{field}.shm")
+    h, w = int(raw.height), int(raw.width)
+    if h == 0 or w == 0:
+        raise InputError(f"{field}.height" if h == 0 else f"{field}.width", "must be > 0")
+    _check_pixels(field, w, h, max_pixels)
+    return w, h
 
 
-def _decode_encoded(data: bytes, field: str, max_pixels: int) -> np.ndarray:
+def decode_image(msg, field: str = "image", max_pixels: int = 4096 * 4096, shm=None,
+                 raw_data=None) -> np.ndarray:
+    """An ``Image`` message -> (H, W, 3) uint8 RGB (a raw RGB8 image: a view of the message
+    bytes, or of the shared memory for a ``shm`` image; ``shm``: the server's shm.Registry;
+    ``raw_data``: the raw pixels when the parser kept them out of the message)."""
+    kind = msg.WhichOneof("source") if msg is not None else None
+    if kind is None:
+        raise InputError(field, "missing (set encoded or raw)")
+    if kind == "encoded":
+        return _decode_encoded(msg.encoded, f"{field}.encoded", max_pixels)
+    if kind == "shm":
+        if shm is None:
+            raise InputError(f"{field}.shm", "this service takes no shared-memory images")
+        m, f = msg.shm, f"{field}.shm"
+        if m.format not in _CHANNELS:
+            raise InputError(f"{f}.format", "must be RGB8, BGR8 or GRAY8")
+        need = int(m.height) * int(m.width) * _CHANNELS[m.format]
+        size = int(m.ref.byte_size) or need
+        if size != need:
+            raise InputError(f"{f}.ref.byte_size", f"{size} bytes do not match height*width*channels = {need}")
+        data = shm.view(m.ref.region, int(m.ref.offset), need, f"{f}.ref")
+        return _pixels(data, int(m.height), int(m.width), m.format, f, max_pixels)
+    return _decode_raw(msg.raw, f"{field}.raw", max_pixels, raw_data)
+
+
+def _encoded_size(data: bytes, field: str, max_pixels: int) -> tuple[int, int]:
     if not data:
         raise InputError(field, "empty")
     if not (data[:8] == _PNG_MAGIC or data[:2] == b"\xff\xd8"):
         raise InputError(field, "not a JPEG or PNG image")
     size = encoded_size(data)
-    if size is not None:
-        if 0 in size:
-            raise InputError(field, f"image header gives size {size[0]}x{size[1]}")
-        _check_pixels(field, *size, max_pixels)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if size is None:  # never decode what the header check could not size
+        raise InputError(field, "not a valid JPEG or PNG: the image size cannot be read from its header")
+    if 0 in size:
+        raise InputError(field, f"image header gives size {size[0]}x{size[1]}")
+    _check_pixels(field, *size, max_pixels)
+    return size
+
+
+def _decode_encoded(data: bytes, field: str, max_pixels: int) -> np.ndarray:
+    _encoded_size(data, field, max_pixels)  # (image_size read the header before: cheap)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), _IMREAD_RGB or cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(field, f"cannot decode the image ({len(data)} bytes)")
     _check_pixels(field, img.shape[1], img.shape[0], max_pixels)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img if _IMREAD_RGB else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def _decode_raw(raw, field: str, max_pixels: int) -> np.ndarray:
+def _decode_raw(raw, field: str, max_pixels: int, data=None) -> np.ndarray:
     if raw.format not in _CHANNELS:
         raise InputError(f"{field}.format", "must be RGB8, BGR8 or GRAY8")
     h, w, c = int(raw.height), int(raw.width), _CHANNELS[raw.format]
     if h == 0 or w == 0:
         raise InputError(f"{field}.height" if h == 0 else f"{field}.width", "must be > 0")
     _check_pixels(field, w, h, max_pixels)
-    if len(raw.data) != h * w * c:
+    if data is None:
+        data = raw.data  # read once: each read of a bytes field is a new bytes object
+    if len(data) != h * w * c:
         raise InputError(
             f"{field}.data",
-            f"{len(raw.data)} bytes do not match height*width*channels = {h}*{w}*{c} = {h * w * c}",
+            f"{len(data)} bytes do not match height*width*channels = {h}*{w}*{c} = {h * w * c}",
         )
-    arr = np.frombuffer(raw.data, np.uint8).reshape(h, w, c)
-    if raw.format == PIXEL_FORMAT_BGR8:
+    return _pixels(data, h, w, raw.format, field, max_pixels)
+
+
+def _pixels(data, h: int, w: int, fmt: int, field: str, max_pixels: int) -> np.ndarray:
+    if h == 0 or w == 0:
+        raise InputError(f"{field}.height" if h == 0 else f"{field}.width", "must be > 0")
+    _check_pixels(field, w, h, max_pixels)
+    c = _CHANNELS[fmt]
+    arr = np.frombuffer(data, np.uint8).reshape(h, w, c)
+    if fmt == PIXEL_FORMAT_BGR8:
         return np.ascontiguousarray(arr[:, :, ::-1])
-    if raw.format == PIXEL_FORMAT_GRAY8:
+    if fmt == PIXEL_FORMAT_GRAY8:
         return np.repeat(arr, 3, axis=2)
-    return arr.copy()  # writable, independent of the message buffer
+    return arr  # read-only view of the message bytes: no copy of an image that is only read
+
+
+def answer_bytes(h: int, w: int, encoding: int, probability: bool, n: int = 1, mask: bool = True) -> int:
+    """An upper bound on the bytes a mask (and probability) of n (h, w) images take on the wire.
+
+    Raw: 1 byte per mask pixel, 4 per probability pixel.  PNG: stored (incompressible)
+    deflate of 8-bit rows, h * (w + 1) plus block and chunk overhead.
+    """
+    px = h * w
+    if encoding == MASK_ENCODING_RAW:
+        per = px * ((1 if mask else 0) + (4 if probability else 0))
+    else:
+        png = h * (w + 1) + 5 * (h * (w + 1) // 16384 + 1) + 256
+        per = png * ((1 if mask else 0) + (1 if probability else 0))
+    return n * (per + 64)
+
+
+def check_answer_size(field: str, h: int, w: int, encoding: int, probability: bool, limit: int,
+                      n: int = 1, mask: bool = True) -> None:
+    """TooLarge before any work when the answer could not be sent under ``limit`` bytes."""
+    need = answer_bytes(h, w, encoding, probability, n, mask)
+    if need > limit:
+        what = "mask and probability" if probability else "mask"
+        raise TooLarge(field, f"the {what} of a {w}x{h} image take up to {need} bytes, over "
+                              f"max_message_bytes = {limit}: send a smaller image, ask for PNG "
+                              f"or no probability")
 
 
 def raw_image_fields(rgb: np.ndarray) -> dict:
@@ -161,8 +257,8 @@ def decode_floats(values, n: int | None, field: str) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- maps out
-def _png(img: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+def _png(img: np.ndarray, params=(cv2.IMWRITE_PNG_COMPRESSION, 1)) -> bytes:
+    ok, buf = cv2.imencode(".png", img, list(params))
     if not ok:  # pragma: no cover - only impossible shapes fail
         raise ValueError(f"cannot encode an array of shape {img.shape} as PNG")
     return buf.tobytes()
@@ -170,22 +266,27 @@ def _png(img: np.ndarray) -> bytes:
 
 def fill_mask(msg, mask: np.ndarray, encoding: int) -> None:
     """Write an (H, W) bool/0-1 mask into a Mask message."""
-    m = np.asarray(mask).astype(bool)
+    m = np.asarray(mask)
+    if m.dtype != np.bool_:
+        m = m.astype(bool)
     msg.height, msg.width = m.shape
     msg.encoding = encoding
+    u8 = m.view(np.uint8)  # 0 / 1, no copy
     if encoding == MASK_ENCODING_RAW:
-        msg.data = m.astype(np.uint8).tobytes()
+        msg.data = u8.tobytes()
     else:
-        msg.data = _png(m.astype(np.uint8) * 255)
+        msg.data = _png(u8 * np.uint8(255), _MASK_PNG)
 
 
 def fill_soft(msg, soft: np.ndarray, encoding: int) -> None:
     """Write an (H, W) map in [0, 1] into a SoftMap message (NaN sent as 0)."""
-    s = np.nan_to_num(np.asarray(soft, dtype=np.float32), nan=0.0).clip(0.0, 1.0)
+    s = np.asarray(soft, dtype="<f4")
+    if not (s.min(initial=0.0) >= 0.0 and s.max(initial=0.0) <= 1.0):  # NaN fails both
+        s = np.nan_to_num(s, nan=0.0).clip(0.0, 1.0)
     msg.height, msg.width = s.shape
     msg.encoding = encoding
     if encoding == MASK_ENCODING_RAW:
-        msg.data = s.astype("<f4").tobytes()
+        msg.data = s.tobytes()
     else:
         msg.data = _png(soft_to_u8(s))
 

@@ -34,9 +34,18 @@ class Running:
         self.health, self.services, self.servicers = health_servicer, services, servicers
         self._stopping = stopping
         self._stopped = threading.Event()
+        self.limiters: list = []
+        self.metrics = None
+        self.metrics_port: int | None = None
+
+    @property
+    def address(self) -> str:
+        """The address actually bound (0.0.0.0:PORT listens on every interface)."""
+        return _join(self.config.host, self.port)
 
     @property
     def target(self) -> str:
+        """An address a client on this host connects to."""
         host = self.config.host
         if host in ("0.0.0.0", "::", "[::]", ""):
             host = "127.0.0.1"
@@ -50,7 +59,21 @@ class Running:
         grace = self.config.grace_s if grace is None else grace
         self._stopping.set()
         self.health.enter_graceful_shutdown()
-        self.server.stop(grace).wait()
+        done = self.server.stop(grace)
+        if not done.wait(grace + 0.05 if grace else 0.05):
+            for s in self.servicers.values():  # end work that outlives the grace (worker processes)
+                close = getattr(s, "close", None)
+                if close is not None:
+                    close()
+            done.wait()
+        for s in self.servicers.values():
+            close = getattr(s, "close", None)
+            if close is not None:
+                close()
+        for lim in self.limiters:
+            lim.close()
+        if self.metrics is not None:
+            self.metrics.close()
         self._stopped.set()
 
     def wait(self, timeout: float | None = None) -> bool:
@@ -82,25 +105,16 @@ class TokenInterceptor(grpc.ServerInterceptor):
     def intercept_service(self, continuation, details):
         if details.method.startswith(self._open) or self._authorized(details):
             return continuation(details)
-        handler = continuation(details)
-        if handler is None:
-            return None
-        return _deny_like(handler)
+        # The same answer for every method, existing or not, before anything is parsed: an
+        # unauthenticated caller learns neither which methods exist nor how requests parse.
+        return _DENY
 
 
-def _deny_like(handler):
-    def deny(_request, context):
-        context.abort(grpc.StatusCode.UNAUTHENTICATED, "authorization: missing or wrong bearer token")
+def _deny(_request, context):
+    context.abort(grpc.StatusCode.UNAUTHENTICATED, "authorization: missing or wrong bearer token")
 
-    kinds = {
-        (False, False): grpc.unary_unary_rpc_method_handler,
-        (False, True): grpc.unary_stream_rpc_method_handler,
-        (True, False): grpc.stream_unary_rpc_method_handler,
-        (True, True): grpc.stream_stream_rpc_method_handler,
-    }
-    make = kinds[(handler.request_streaming, handler.response_streaming)]
-    return make(deny, request_deserializer=handler.request_deserializer,
-                response_serializer=handler.response_serializer)
+
+_DENY = grpc.stream_stream_rpc_method_handler(_deny)  # raw bytes in: nothing is deserialized
 
 
 # ---------------------------------------------------------------------------- reflection
@@ -121,9 +135,52 @@ def reflection_pool(service_names: list[str]):
         added.add(fd.name)
 
     for name in service_names:
+        if name == REFLECTION_V1:
+            continue
         src = protos.kserve_pool() if name.startswith("inference.") else default
         add(src.FindServiceByName(name).file)
+    if REFLECTION_V1 in service_names:
+        pool.AddSerializedFile(_reflection_v1_file())
     return pool
+
+
+REFLECTION_V1 = "grpc.reflection.v1.ServerReflection"
+
+
+def _reflection_v1_file() -> bytes:
+    """grpc/reflection/v1/reflection.proto: v1alpha's file under the v1 package (the two are
+    the same protocol on the wire: same messages, same field numbers)."""
+    from google.protobuf import descriptor_pb2
+    from grpc_reflection.v1alpha import reflection_pb2
+
+    fdp = descriptor_pb2.FileDescriptorProto()
+    reflection_pb2.DESCRIPTOR.CopyToProto(fdp)
+    fdp.name, fdp.package = "grpc/reflection/v1/reflection.proto", "grpc.reflection.v1"
+    old, new = ".grpc.reflection.v1alpha.", ".grpc.reflection.v1."
+    def rename(msgs) -> None:
+        for msg in msgs:
+            for f in msg.field:
+                if f.type_name:
+                    f.type_name = f.type_name.replace(old, new)
+            rename(msg.nested_type)
+
+    rename(fdp.message_type)
+    for svc in fdp.service:
+        for m in svc.method:
+            m.input_type, m.output_type = m.input_type.replace(old, new), m.output_type.replace(old, new)
+    return fdp.SerializeToString()
+
+
+def _add_reflection(server: grpc.Server, served: list[str]) -> None:
+    """Serve grpc.reflection.v1alpha and grpc.reflection.v1 (one servicer, both method paths)."""
+    from grpc_reflection.v1alpha import reflection, reflection_pb2
+
+    servicer = reflection.ReflectionServicer(served, pool=reflection_pool(served))
+    method = grpc.stream_stream_rpc_method_handler(
+        servicer.ServerReflectionInfo, request_deserializer=reflection_pb2.ServerReflectionRequest.FromString,
+        response_serializer=reflection_pb2.ServerReflectionResponse.SerializeToString)
+    for name in (reflection.SERVICE_NAME, REFLECTION_V1):
+        server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(name, {"ServerReflectionInfo": method}),))
 
 
 # ---------------------------------------------------------------------------- building
@@ -134,6 +191,22 @@ def _read(path: str, field: str) -> bytes:
         raise ConfigError(f"{field}: cannot read {path} ({e.strerror})") from None
 
 
+def _join(host: str, port: int) -> str:
+    return f"[{host}]:{port}" if ":" in host and not host.startswith("[") else f"{host}:{port}"
+
+
+def is_loopback(host: str) -> bool:
+    import ipaddress
+
+    h = host.strip("[]")
+    if h == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(h).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to anything
+
+
 def start(config: ServiceConfig, register: list[Callable[[grpc.Server, threading.Event], tuple[str, object]]]) -> Running:
     """Build, bind and start a server; ``register`` callbacks add servicers, return (name, servicer)."""
     options = [
@@ -141,7 +214,18 @@ def start(config: ServiceConfig, register: list[Callable[[grpc.Server, threading
         ("grpc.max_receive_message_length", config.max_message_bytes),
         ("grpc.so_reuseport", 0),  # a taken port is an error, not a silently shared one
     ]
-    interceptors = [TokenInterceptor(config.token)] if config.token else []
+    from .rpc import MalformedInterceptor, StreamLimiter
+
+    metrics = None
+    interceptors = []
+    if config.metrics_port is not None:
+        from .metrics import Metrics, MetricsInterceptor
+
+        metrics = Metrics()
+        interceptors.append(MetricsInterceptor(metrics))  # outermost: counts refused calls too
+    if config.token:
+        interceptors.append(TokenInterceptor(config.token))
+    interceptors.append(MalformedInterceptor())
     creds = None
     if config.tls:
         creds = grpc.ssl_server_credentials([(_read(config.tls_key, "tls_key"), _read(config.tls_cert, "tls_cert"))])
@@ -150,21 +234,31 @@ def start(config: ServiceConfig, register: list[Callable[[grpc.Server, threading
         options=options, interceptors=interceptors, maximum_concurrent_rpcs=config.max_concurrent_rpcs,
     )
     stopping = threading.Event()
+    from .shm import Registry
+
+    limiter = StreamLimiter(config.streams, config.stream_idle_s)  # shared by every service
+    regions = Registry()  # shared memory: one registry for roadtrace.v1 and KServe
     names, servicers = [], {}
     for reg in register:
         name, servicer = reg(server, stopping)
         names.append(name)
         servicers[name] = servicer
+        if hasattr(servicer, "streams"):
+            servicer.streams = limiter
+        if hasattr(servicer, "shm"):
+            servicer.shm = regions
+        if metrics is not None and getattr(servicer, "model_stats", None) is not None:
+            servicer.model_stats.on_run = metrics.observe_model
     hs = health.HealthServicer(experimental_non_blocking=True)
     health_pb2_grpc.add_HealthServicer_to_server(hs, server)
-    for name in ["", *names]:
-        hs.set(name, health_pb2.HealthCheckResponse.SERVING)
     served = [*names, HEALTH]
     if config.reflection:
         from grpc_reflection.v1alpha import reflection
 
-        served.append(reflection.SERVICE_NAME)
-        reflection.enable_server_reflection(served, server, pool=reflection_pool(served))
+        served += [REFLECTION_V1, reflection.SERVICE_NAME]
+        _add_reflection(server, served)
+    for name in ["", *served]:  # health answers for every service this server serves
+        hs.set(name, health_pb2.HealthCheckResponse.SERVING)
     host = config.host if ":" not in config.host or config.host.startswith("[") else f"[{config.host}]"
     address = f"{host}:{config.port}"
     try:
@@ -174,8 +268,21 @@ def start(config: ServiceConfig, register: list[Callable[[grpc.Server, threading
     if port == 0:
         raise ConfigError(f"port: cannot bind {address}")
     server.start()
-    log.info("serving %s on %s (%s)", ", ".join(names), address, "TLS" if creds else "plaintext")
-    return Running(server, port, config, hs, served, servicers, stopping)
+    running = Running(server, port, config, hs, served, servicers, stopping)
+    running.limiters.append(limiter)
+    running.metrics = metrics
+    if metrics is not None:
+        try:
+            running.metrics_port = metrics.serve(config.host, config.metrics_port)
+        except OSError as e:
+            server.stop(0)
+            raise ConfigError(f"metrics_port: cannot bind {config.host}:{config.metrics_port} ({e.strerror})") from None
+        log.info("Prometheus metrics on http://%s/metrics", _join(config.host, running.metrics_port))
+    log.info("serving %s on %s (%s)", ", ".join(names), running.address, "TLS" if creds else "plaintext")
+    if not is_loopback(config.host) and not creds and not config.token:
+        log.warning("%s is reachable from other hosts with neither TLS nor a token: anyone who can "
+                    "reach it can call it (set --tls-cert/--tls-key and --token-file)", running.address)
+    return running
 
 
 def serve_segment(config: ServiceConfig, model=None, before_run: Callable[[], None] | None = None) -> Running:
@@ -188,28 +295,41 @@ def serve_segment(config: ServiceConfig, model=None, before_run: Callable[[], No
             raise ConfigError("model: required to serve segment")
         model = Segmenter(config.model, config.providers, config.threads)
 
+    from .stats import ModelStats
+
+    model_stats = ModelStats()  # one model: both protocols report into the same statistics
+
     def seg(server, stopping):
-        s = segment.SegmentServicer(model, config, before_run=before_run)
+        s = segment.SegmentServicer(model, config, before_run=before_run, model_stats=model_stats)
         return segment.add_to_server(s, server), s
 
     def ks(server, stopping):
         from . import kserve
 
-        s = kserve.KServeServicer(model, config, ready=lambda: not stopping.is_set())
+        s = kserve.KServeServicer(model, config, ready=lambda: not stopping.is_set(), model_stats=model_stats)
         return kserve.add_to_server(s, server), s
 
     return start(config, [seg, ks] if config.kserve else [seg])
 
 
 def serve_autolabel(config: ServiceConfig, labeler_config=None, factory=None) -> Running:
-    """Start the autolabel server; ``factory(config)`` builds the per-call pipeline."""
+    """Start the autolabel server.
+
+    ``factory``: None (the labeler pipeline in worker processes), an object with ``load()`` /
+    ``build(cfg, state)`` (run in worker processes; picklable), or a plain ``factory(cfg)``
+    (run in the server's threads: tests)."""
     from . import autolabel
 
     servicer = autolabel.AutolabelServicer(config, labeler_config=labeler_config, factory=factory)
     if factory is None:
         autolabel.check_pipeline(servicer.base, config.components)
+    servicer.start()  # the workers have loaded the pipeline (backbone) before health says SERVING
 
     def reg(server, stopping):
         return autolabel.add_to_server(servicer, server), servicer
 
-    return start(config, [reg])
+    try:
+        return start(config, [reg])
+    except BaseException:
+        servicer.close()
+        raise
