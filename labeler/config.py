@@ -6,7 +6,6 @@ key, a wrong type or an out-of-range value is rejected with an error that names 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import re
 from dataclasses import dataclass, field, fields
@@ -15,6 +14,7 @@ from typing import Any, Mapping
 
 
 from roadtrace.core.device import check_device
+from roadtrace.core.settings import read_mapping_file
 from roadtrace.core.errors import ConfigError  # noqa: F401  (defined once, in core; .field names the key)
 
 
@@ -302,21 +302,7 @@ def read_params(path: str | Path) -> dict[str, Any]:
     a sequence's own params; every key and value has been checked.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise ConfigError(f"params file {path}: cannot read ({e.strerror})") from None
-    try:
-        if path.suffix.lower() == ".json":
-            data = json.loads(text)
-        else:
-            import yaml
-
-            data = yaml.safe_load(text)
-    except Exception as e:  # yaml.YAMLError / json.JSONDecodeError
-        raise ConfigError(f"params file {path}: not valid {path.suffix or 'YAML'}: {e}") from None
-    if data is None:
-        data = {}
+    data = read_mapping_file(path, "params file")
     try:
         from_mapping(data)
     except ConfigError as e:

@@ -8,6 +8,7 @@ from typing import Any
 
 from roadtrace.core.components import COMPONENTS as AUTOLABEL_COMPONENTS, parse_components
 from roadtrace.core.errors import ConfigError  # noqa: F401  (the one ConfigError; .field names the setting)
+from roadtrace.core.settings import read_mapping_file
 
 # Labeler params that name backbones, files and devices on the server: never set per call.
 SERVER_KEYS = ("features", "features_checkpoint", "features_device", "features_batch_size",
@@ -200,27 +201,7 @@ def read_config_file(path: str) -> dict[str, Any]:
     """A server config file (YAML, or JSON by its .json suffix): a flat mapping of ServiceConfig
     settings by field name (``workers: 8``, ``max_image_pixels: 4000000``, ...), plus
     ``token_file``.  Unknown keys are refused by name; values are checked as flags are."""
-    import json
-    from pathlib import Path
-
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as e:
-        raise ConfigError(f"config: cannot read {path} ({e.strerror})") from None
-    try:
-        if p.suffix.lower() == ".json":
-            data = json.loads(text)
-        else:
-            import yaml
-
-            data = yaml.safe_load(text)
-    except Exception as e:  # yaml.YAMLError / json.JSONDecodeError
-        raise ConfigError(f"config: {path} is not valid {p.suffix.lstrip('.').upper() or 'YAML'}: {e}") from None
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"config: {path} must hold a mapping of settings, got {type(data).__name__}")
+    data = read_mapping_file(path, "config")
     known = {f.name for f in dataclasses.fields(ServiceConfig)} - {"token"} | {"token_file"}
     for key in data:
         if key not in known:

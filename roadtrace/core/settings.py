@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
 from typing import Any, Mapping
 
 from .errors import ConfigError
@@ -17,3 +19,30 @@ def check_overrides(params: Mapping[str, Any], cls, what: str) -> dict[str, Any]
         if key not in known:
             raise ConfigError(key, f"unknown {what} (known: {', '.join(sorted(known))})")
     return dict(params)
+
+
+def read_mapping_file(path: str | Path, what: str) -> dict[str, Any]:
+    """A flat settings file as a dict: JSON by its ``.json`` suffix, else YAML; empty -> {}.
+
+    ``what`` starts every error (``"params file x.yaml"``, ``"config"``), so a user learns
+    which file was unreadable, not valid, or not a mapping."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError(f"{what}: cannot read {path} ({e.strerror})") from None
+    try:
+        if path.suffix.lower() == ".json":
+            data = json.loads(text)
+        else:
+            import yaml
+
+            data = yaml.safe_load(text)
+    except Exception as e:  # yaml.YAMLError / json.JSONDecodeError
+        kind = path.suffix.lstrip(".").upper() if path.suffix.lower() == ".json" else "YAML"
+        raise ConfigError(f"{what}: {path} is not valid {kind}: {e}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{what}: {path}: expected a mapping of settings, got {type(data).__name__}")
+    return data
