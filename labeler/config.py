@@ -48,6 +48,13 @@ class LabelerConfig:
     gradient_threshold: bool = True  # False: eps forced to 0 (ablation "no thresholding")
     # --- 11. camera label --------------------------------------------------------------------
     min_refrence_feats: int = 200  # (sic, the authors' spelling) trajectory patches needed
+    # The 200-rule as a fallback (labeler.camera.prototype.reference_need): "relative" refits
+    # on a frame with the scaled 200, or camera_reference_fraction of the remembered
+    # reference's patches, or (nothing remembered) camera_min_patches; "paper": the scaled
+    # 200 or memory or no label (the old switch that could silence the camera).
+    camera_reference_rule: str = "relative"
+    camera_min_patches: int = 16
+    camera_reference_fraction: float = 0.5
     camera_label_std: float = 0.6  # sigma_C
     features: str = "efficientnet-lite0"  # backbone registry name
     features_checkpoint: str | None = None  # local weights file (dinov2: required)
@@ -111,10 +118,12 @@ def plain_dict(config) -> dict[str, Any]:
 _POSITIVE = {
     "trajectory_length", "lidar_fov", "max_pcd2gnss_distance", "track_width",
     "max_center2wheel_distance", "height_label_std", "max_radial_dist",
-    "gradient_label_std", "camera_label_std", "crf_gaussian_sxy", "crf_bilateral_sxy",
+    "gradient_label_std", "camera_label_std", "crf_gaussian_sxy", "camera_min_patches",
+    "camera_reference_fraction", "crf_bilateral_sxy",
     "crf_bilateral_srgb", "features_batch_size",
 }
-_UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold"}
+_UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold",
+                  "camera_reference_fraction"}
 _NON_NEGATIVE = {
     "height_filter_threshold", "distance_filter_threshold", "occlusion_filter_pixel_threshold",
     "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",
@@ -124,6 +133,7 @@ _CHOICES = {
     "occlusion_policy": ("stop", "discard"),
     "crf_mode": ("full", "fast"),
     "camera_scoring": ("discriminant", "prototype", "kmeans", "knn"),
+    "camera_reference_rule": ("relative", "paper"),
     "camera_negatives": ("lidar+top", "lidar", "top"),
     "features_normalization": ("tf", "imagenet"),
     "fusion_mode": ("mean", "confidence"),

@@ -621,3 +621,77 @@ def test_backbone_follows_the_camera_config():
     assert backbone_options(LabelerConfig(features="dinov2")) == {}
     with pytest.raises(BackboneError, match="features_normalization"):
         create_backbone("efficientnet-lite0", device="cpu", normalization="caffe")
+
+
+# --------------------------------------------------------------------------- the camera never goes silent
+def _wide_scene(seed=0):
+    """A stride-8-like grid (50 x 153, a 1224 x 400 image) with a narrow road: columns 70-83."""
+    f, _ = _snow_scene(seed, h=50, w=153)
+    f = f.copy()
+    rng = np.random.default_rng(seed + 7)
+    white, side = np.eye(6)[0], np.eye(6)[1]
+    f[:] = white - 0.15 * side + 0.03 * rng.normal(size=f.shape)
+    f[:, 70:84] = white + 0.15 * side + 0.03 * rng.normal(size=(50, 14, 6))
+    f[:8] = np.eye(6)[2] + 0.03 * rng.normal(size=(8, 153, 6))
+    road = np.zeros((50, 153), bool)
+    road[8:, 70:84] = True
+    return f.astype(np.float32), road
+
+
+def test_reference_need_is_a_fallback_not_a_switch():
+    from roadtrace.labeler.camera.prototype import reference_need
+
+    need = min_feats_for_grid(200, (50, 153))  # 629 on the stride-8 grid of a 1224x400 image
+    assert need == 629
+    assert reference_need(need, 0) == 16  # nothing remembered: a few patches are enough
+    assert reference_need(need, 500) == 250  # half of what the remembered reference had
+    assert reference_need(need, 5000) == 629  # never more than the paper's scaled 200
+    assert reference_need(need, 10) == 16  # never below the floor
+    assert reference_need(need, 0, rule="paper") == 629
+    assert reference_need(8, 0) == 8  # a tiny grid: the scaled 200 itself is the cap
+    with pytest.raises(CameraLabelError, match="camera_reference_rule"):
+        reference_need(need, 0, rule="always")
+    with pytest.raises(CameraLabelError, match="camera_min_patches"):
+        reference_need(need, 0, min_patches=0)
+
+
+@pytest.mark.parametrize("scoring", ["discriminant", "prototype"])
+def test_camera_labels_the_first_frame_of_a_narrow_trajectory(scoring):
+    """The C row (no lidar): a 1224x400 image on the stride-8 grid, a trajectory of 14 x 30 =
+    420 patches (the scaled 200-rule asks for 629).  The old switch gave no label at all."""
+    f, road = _wide_scene()
+    H, W = 400, 1224
+    traj = np.zeros((H, W), bool)
+    traj[160:400, 70 * 8:84 * 8] = True  # patch rows 20-49, columns 70-83
+    cfg = LabelerConfig(camera_negatives="top", camera_scoring=scoring)
+    cam = CameraLabeler(backbone=object(), config=cfg)
+    first = cam.label_from_features(f, traj, (H, W))
+    assert first.n_trajectory_patches == 420 and first.min_feats == 16
+    assert first.source == "current" and np.isfinite(first.label).all()
+    if scoring == "discriminant":  # taught by the trajectory and the top rows only: road vs sky
+        assert first.patch_label[road].mean() > 0.8 and first.patch_label[:8].mean() < 0.2
+    # the next frame's trajectory is cut short by a car ahead: 14 x 5 patches, under half of
+    # 420: the remembered reference, not a fit on 70 patches
+    short = np.zeros((H, W), bool)
+    short[360:400, 70 * 8:84 * 8] = True
+    second = cam.label_from_features(_wide_scene(1)[0], short, (H, W))
+    assert second.source == "memory" and second.min_feats == 210 and second.known
+    # a frame with at least half as many refits
+    third = cam.label_from_features(_wide_scene(2)[0], traj, (H, W))
+    assert third.source == "current"
+    # the old switch stays one setting away and is silent here
+    old = CameraLabeler(backbone=object(), config=cfg.replace(camera_reference_rule="paper"))
+    assert old.label_from_features(f, traj, (H, W)).source == "none"
+
+
+def test_camera_labels_a_small_image_with_a_short_trajectory():
+    """397 x 120 (a 15 x 50 grid at stride 8): 24 trajectory patches, the top two rows negative."""
+    f, road = _wide_scene()
+    f = np.ascontiguousarray(f[::3][:15, 50:100])
+    H, W = 120, 400
+    traj = np.zeros((H, W), bool)
+    traj[72:120, 20 * 8:26 * 8] = True  # rows 9-14, columns 20-25 (road: columns 20-33)
+    cam = CameraLabeler(backbone=object(), config=LabelerConfig(camera_negatives="top"))
+    res = cam.label_from_features(f, traj, (H, W))
+    assert res.source == "current" and res.n_trajectory_patches == 36
+    assert res.patch_label[3:, 20:34].mean() > 0.8 and res.patch_label[:2].mean() < 0.2

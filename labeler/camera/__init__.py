@@ -36,6 +36,7 @@ from .prototype import (
     min_feats_for_grid,
     patch_fraction,
     prototype_update,
+    reference_need,
     trajectory_patches,
 )
 from .registry import Backbone, BackboneError, create_backbone, list_backbones, register_backbone
@@ -44,7 +45,7 @@ __all__ = [
     "Backbone", "BackboneError", "create_backbone", "list_backbones", "register_backbone",
     "CameraLabel", "CameraLabeler", "CameraLabelError", "PrototypeMemory", "SCORINGS",
     "build_reference", "mean_prototype", "min_feats_for_grid", "patch_fraction",
-    "prototype_update", "trajectory_patches", "camera_label_from_similarity",
+    "prototype_update", "reference_need", "trajectory_patches", "camera_label_from_similarity",
     "camera_patch_label", "cosine_similarity", "normalised_similarity", "similarity",
     "upsample_patch_label", "CAMERA_SCORINGS", "NEGATIVE_SOURCES", "backbone_options",
     "discriminant_label", "fit_discriminant", "fit_ridge", "patch_label", "ridge_score",

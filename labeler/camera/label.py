@@ -19,6 +19,13 @@ lidar pixel label (``lidar=`` of ``label_from_features``); without one only the 
 positive and the top rows negative.  Its 200-rule counts the positive patches; the model of
 the last frame that had enough is remembered like the prototype.
 
+The 200-rule is a fallback, not a switch (``prototype.reference_need``, config
+``camera_reference_rule``): a frame refits when it has the paper's scaled 200 positives, or at
+least ``camera_reference_fraction`` of what the remembered reference was built from, or, with
+nothing remembered yet, ``camera_min_patches``.  So the first frame of a sequence, a narrow
+trajectory, a small image or a coarse grid still give a label whenever the trajectory covers a
+few patches.
+
 If the frame's maximum similarity is not positive (possible only with a remembered
 reference) C is left unnormalised, so nothing looks like road.  A frame without any
 reference (too few trajectory patches and none before) gets an all-NaN label: unknown.
@@ -43,6 +50,7 @@ from .prototype import (
     CameraLabelError,
     PrototypeMemory,
     min_feats_for_grid,
+    reference_need,
     trajectory_patches,
 )
 
@@ -182,6 +190,7 @@ class CameraLabeler:
             kmeans_k=kmeans_k, max_reference=max_reference,
         )
         self.model: np.ndarray | None = None  # discriminant: (D + 1,) of the last good frame
+        self.model_n = 0  # positive patches the remembered model was fitted on
 
     @property
     def needs_lidar(self) -> bool:
@@ -204,6 +213,15 @@ class CameraLabeler:
         """Forget the remembered reference (a new sequence starts)."""
         self.memory.reset()
         self.model = None
+        self.model_n = 0
+
+    def _need(self, grid) -> int:
+        """The patch count a frame on ``grid`` needs for a fresh reference, given the memory."""
+        c = self.config
+        need_200 = min_feats_for_grid(c.min_refrence_feats, grid, self.min_feats_rule)
+        n_mem = self.model_n if self.scoring == "discriminant" else self.memory.n_reference
+        return reference_need(need_200, n_mem, c.camera_reference_rule, c.camera_min_patches,
+                              c.camera_reference_fraction)
 
     def label_from_features(self, features: np.ndarray, trajectory_mask: np.ndarray,
                             image_shape: tuple[int, int] | None = None,
@@ -228,7 +246,7 @@ class CameraLabeler:
             raise CameraLabelError(f"lidar: shape {np.shape(lidar)} differs from the image {shape}")
         grid = f.shape[:2]
         traj = trajectory_patches(mask.astype(bool), grid, self.min_patch_fraction)
-        need = min_feats_for_grid(self.config.min_refrence_feats, grid, self.min_feats_rule)
+        need = self._need(grid)
         if self.scoring == "discriminant":
             return self._discriminant(f, traj, need, shape, lidar)
         ref, source, n = self.memory.update(f, traj, min_feats=need)
@@ -242,7 +260,7 @@ class CameraLabeler:
                          lidar: np.ndarray | None = None) -> bool:
         """Whether a frame would give a new reference (the 200-rule), without its features."""
         traj = trajectory_patches(np.asarray(trajectory_mask, bool), grid, self.min_patch_fraction)
-        need = max(min_feats_for_grid(self.config.min_refrence_feats, grid, self.min_feats_rule), 1)
+        need = max(self._need(grid), 1)
         if self.scoring != "discriminant":
             return int(traj.sum()) >= need
         pos, neg = self._samples(traj, grid, lidar)
@@ -260,6 +278,7 @@ class CameraLabeler:
         n = int(pos.sum())
         if n >= max(need, 1) and int(neg.sum()) >= max(need, 1):
             self.model = fit_discriminant(f, pos, neg, self.config.camera_ridge)
+            self.model_n = n
             source = "current"
         elif self.model is not None:
             source = "memory"

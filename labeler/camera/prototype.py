@@ -18,6 +18,15 @@
   image (a 28 x 87 grid).  With another grid (efficientnet at stride 8 has ~8000 cells) the
   same *fraction of the image* is ``ceil(min_refrence_feats * h * w / (28 * 87))``; rule
   ``"count"`` keeps the raw number instead.
+* ``reference_need``: the 200-rule as a *fallback*, not a switch (the paper: a frame with too
+  few trajectory patches reuses the earlier reference).  A frame gives a fresh reference when
+  it has at least ``min(need_200, max(min_patches, ceil(fraction * n_memory)))`` patches,
+  ``n_memory`` being what the remembered reference was built from: the paper's scaled 200, or
+  where the camera's grid or a narrow trajectory never reaches it, a good share of what this
+  sequence's last reference had.  With nothing remembered (the first frame of a sequence)
+  ``min_patches`` (a statistical floor, 16 by default) is enough, so whenever a trajectory
+  covers a few patches the camera gives a label.  Rule ``"paper"`` keeps the old switch
+  (need_200 always, else memory, else nothing).
 """
 from __future__ import annotations
 
@@ -30,6 +39,7 @@ import numpy as np
 PAPER_GRID = (28, 87)  # DINOv2 patch grid of the paper's 1224x400 input (14-px patches)
 SCORINGS = ("prototype", "kmeans", "knn")
 MIN_FEATS_RULES = ("fraction", "count")
+REFERENCE_RULES = ("relative", "paper")
 
 
 class CameraLabelError(ValueError):
@@ -70,6 +80,27 @@ def min_feats_for_grid(
         return int(min_refrence_feats)
     h, w = grid_shape
     return int(math.ceil(min_refrence_feats * (h * w) / (PAPER_GRID[0] * PAPER_GRID[1]) - 1e-9))
+
+
+def reference_need(need_200: int, n_memory: int, rule: str = "relative", min_patches: int = 16,
+                   fraction: float = 0.5) -> int:
+    """Patches a frame needs for a fresh reference (``reference_need`` in the module doc).
+
+    ``need_200``: the 200-rule on this grid (``min_feats_for_grid``); ``n_memory``: the patch
+    count of the remembered reference (0: none yet).
+    """
+    if rule not in REFERENCE_RULES:
+        raise CameraLabelError(f"camera_reference_rule: must be one of {REFERENCE_RULES}, got {rule!r}")
+    if min_patches < 1:
+        raise CameraLabelError(f"camera_min_patches: must be >= 1, got {min_patches}")
+    if not 0 < fraction <= 1:
+        raise CameraLabelError(f"camera_reference_fraction: must be in (0, 1], got {fraction}")
+    need_200 = max(int(need_200), 1)
+    if rule == "paper":
+        return need_200
+    if n_memory <= 0:
+        return min(need_200, int(min_patches))
+    return min(need_200, max(int(min_patches), int(math.ceil(fraction * n_memory - 1e-9))))
 
 
 def _unit(x: np.ndarray, eps: float = 1e-12) -> np.ndarray:
@@ -167,6 +198,7 @@ class PrototypeMemory:
     kmeans_k: int = 4
     max_reference: int = 4096
     reference: np.ndarray | None = None
+    n_reference: int = 0  # trajectory patches the remembered reference was built from
 
     def __post_init__(self):
         if self.scoring not in SCORINGS:
@@ -183,6 +215,7 @@ class PrototypeMemory:
         )
         if source == "current":
             self.reference = ref
+            self.n_reference = n
         return ref, source, n
 
     def _kw(self) -> dict:
@@ -194,3 +227,4 @@ class PrototypeMemory:
 
     def reset(self) -> None:
         self.reference = None
+        self.n_reference = 0
