@@ -9,6 +9,16 @@ import time
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", metavar="OUT", help="output directory (a native sequence)")
     parser.add_argument("--scene", choices=("countryside", "suburb"), default="countryside")
+    parser.add_argument("--family", default=None,
+                        help="scene family (docs/sim.md): countryside, suburb, flat-shoulder, low-shoulder, "
+                             "flush-yards, flush-country, divided, parked, curves-crests, bare-road; "
+                             "overrides --scene")
+    parser.add_argument("--lidar", choices=("vlp16", "vlp32c", "hdl64e", "os128"), default="vlp32c",
+                        help="beam layout (default vlp32c), mounted 2.1 m over the ground")
+    parser.add_argument("--fov", type=float, default=None,
+                        help="camera horizontal field of view in degrees (default 87, f = 640 px at 1224)")
+    parser.add_argument("--camera-z", dest="camera_z", type=float, default=-0.3,
+                        help="camera height relative to the lidar, m (default -0.3)")
     parser.add_argument("--frames", type=int, default=20, help="number of frames (default 20)")
     parser.add_argument("--seed", type=int, default=0, help="random seed: same seed, same bytes")
     parser.add_argument("--every", type=float, default=10.0,
@@ -18,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", default=None, help="sequence name (default SCENE-SEED)")
     parser.add_argument("--weather", choices=("overcast", "sunny", "snowfall"), default=None,
                         help="lighting (default: drawn from the seed)")
-    parser.add_argument("--surface", choices=("snowy", "mixed", "slushy"), default=None,
+    parser.add_argument("--surface", choices=("snowy", "mixed", "slushy", "bare"), default=None,
                         help="road surface (default: drawn from the seed)")
     parser.add_argument("--two-lane", dest="two_lane", choices=("yes", "no"), default=None,
                         help="force a two-lane or a single-lane road (default: drawn from the seed)")
@@ -26,8 +36,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import math
+
+    from .camera import CameraModel
+    from .lidar import LIDARS, LidarModel
     from .scene import Synthesizer
-    from .world import SceneConfig
+    from .world import SceneConfig, family_config
 
     if args.frames < 1:
         print("synth: --frames must be >= 1", file=sys.stderr)
@@ -40,9 +54,17 @@ def run(args: argparse.Namespace) -> int:
     if args.two_lane:
         overrides["two_lane"] = args.two_lane == "yes"
     try:
-        cfg = SceneConfig.for_scene(args.scene, **overrides)
-        syn = Synthesizer(args.scene, frames=args.frames, seed=args.seed, every=args.every,
-                          width=args.width, height=args.height, config=cfg)
+        if args.family:
+            cfg = family_config(args.family, **overrides)
+        else:
+            cfg = SceneConfig.for_scene(args.scene, **overrides)
+        if args.fov is not None and not 30.0 <= args.fov <= 120.0:
+            raise ValueError(f"--fov: must lie in [30, 120] degrees, got {args.fov}")
+        focal = 640.0 if args.fov is None else 612.0 / math.tan(math.radians(args.fov) / 2)
+        camera = CameraModel(width=args.width, height=args.height, focal=focal,
+                             position=(0.5, 0.0, float(args.camera_z)))
+        syn = Synthesizer(cfg.scene, frames=args.frames, seed=args.seed, every=args.every,
+                          config=cfg, lidar=LidarModel(elevations=LIDARS[args.lidar]), camera=camera)
     except ValueError as e:
         print(f"synth: {e}", file=sys.stderr)
         return 2
@@ -54,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"\rsynth: frame {i + 1}/{args.frames}  ({el / (i + 1):.1f} s/frame)", end="",
                   file=sys.stderr, flush=True)
 
-    out = syn.write(args.out, name=args.name, progress=progress)
+    name = args.name or (f"{args.family}-{args.seed}" if args.family else None)
+    out = syn.write(args.out, name=name, progress=progress)
     if not args.quiet:
         d = syn.describe()
         print(f"\nsynth: wrote {out} ({args.frames} frames, {d['poses']} poses at 20 Hz; "

@@ -1,4 +1,5 @@
-"""A Velodyne VLP-32C-like spinning lidar cast against the synthetic world."""
+"""A Velodyne VLP-32C-like spinning lidar cast against the synthetic world (other beam layouts:
+``LIDARS``: vlp16, vlp32c, hdl64e, os128)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -15,6 +16,16 @@ VLP32C_ELEVATIONS = (
     -2.667, -2.333, -2.0, -1.667, -1.333, -1.0, -0.667, -0.333, 0.0, 0.333, 0.667, 1.0, 1.333,
     1.667, 2.333, 3.333, 4.667, 7.0, 10.333, 15.0,
 )
+
+# Other sensors (beam elevations, degrees, lowest first), all mounted like the VLP-32C.
+VLP16_ELEVATIONS = tuple(float(x) for x in np.arange(-15.0, 15.1, 2.0))
+# HDL-64E (KITTI's): an upper block of 32 beams from +2 to -8.33 deg, a lower one to -24.8.
+HDL64E_ELEVATIONS = tuple(sorted(
+    [round(2.0 - i * (10.33 / 31), 3) for i in range(32)]
+    + [round(-8.83 - i * (15.97 / 31), 3) for i in range(32)]))
+OS128_ELEVATIONS = tuple(round(float(x), 3) for x in np.linspace(-22.5, 22.5, 128))
+LIDARS = {"vlp16": VLP16_ELEVATIONS, "vlp32c": VLP32C_ELEVATIONS, "hdl64e": HDL64E_ELEVATIONS,
+          "os128": OS128_ELEVATIONS}
 
 # Lidar reflectivity of terrain classes (roads use their albedo instead).
 _REFLECTIVITY = {BANK: 0.8, DITCH: 0.8, FIELD: 0.8, YARD: 0.8, SIDEWALK: 0.6, DRIVEWAY: 0.5, FOREST: 0.25}

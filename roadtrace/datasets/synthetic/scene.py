@@ -120,7 +120,10 @@ class Synthesizer:
         parked = w.parked_on_road
         s = s_ego + gap
         if onc and not any(abs(s - q) < 9.0 for q in parked):
-            d = float(np.interp(s, w.st, w.half_smooth[0])) / 2 + rng.uniform(-0.2, 0.2)
+            if w.divided:
+                d = float(np.interp(s, w.st, w.lane_center_l)) + rng.uniform(-0.2, 0.2)
+            else:
+                d = float(np.interp(s, w.st, w.half_smooth[0])) / 2 + rng.uniform(-0.2, 0.2)
             p, h = w.place(s, d)
             out.extend(props.vehicle(kind, p, h + np.pi + rng.uniform(-0.03, 0.03), color))
         return out

@@ -27,6 +27,10 @@ CLASS_NAMES = {
     FENCE: "fence",
 }
 SCENES = ("countryside", "suburb")
+SHOULDERS = ("bank", "flat", "lower")
+SURFACES = ("snowy", "mixed", "slushy", "bare")
+# Flush-lot materials (index 0: the default driveway mix of road snow and gravel).
+LOT_MATERIALS = ("default", "sand", "gravel", "asphalt", "wet asphalt", "packed snow")
 
 
 @dataclass(frozen=True)
@@ -47,6 +51,11 @@ class SceneConfig:
     weather: str | None = None  # overcast | sunny | snowfall; None: drawn per sequence
     surface: str | None = None  # snowy | mixed | slushy road surface; None: drawn per sequence
     vibration_prob: float = 0.1  # per frame: lidar vibration (ring ripple, paper Fig. 7a)
+    # --- scene families (docs/sim.md "Scene families"); the defaults give the original world
+    shoulder: str = "bank"  # bank | flat (0-5 cm step, ditch or level field at the edge) | lower (0-5 cm below)
+    flush_lots: bool = False  # yards / parking lots flush with the road, of other materials
+    divided: bool = False  # two carriageways with a snowbank between them (two-lane)
+    relief: float = 1.0  # scale of the vertical profile (crests) — 1: the original grades
 
     def __post_init__(self):
         if self.scene not in SCENES:
@@ -68,8 +77,12 @@ class SceneConfig:
             raise ValueError(f"parked_per_km: must be >= 0, got {self.parked_per_km}")
         if self.weather not in (None, "overcast", "sunny", "snowfall"):
             raise ValueError(f"weather: must be overcast, sunny or snowfall, got {self.weather!r}")
-        if self.surface not in (None, "snowy", "mixed", "slushy"):
-            raise ValueError(f"surface: must be snowy, mixed or slushy, got {self.surface!r}")
+        if self.surface not in (None,) + SURFACES:
+            raise ValueError(f"surface: must be one of {SURFACES}, got {self.surface!r}")
+        if self.shoulder not in SHOULDERS:
+            raise ValueError(f"shoulder: must be one of {SHOULDERS}, got {self.shoulder!r}")
+        if not 0.0 <= self.relief <= 5.0:
+            raise ValueError(f"relief: must lie in [0, 5], got {self.relief}")
 
     @classmethod
     def for_scene(cls, scene: str, **overrides) -> "SceneConfig":
@@ -87,12 +100,35 @@ class SceneConfig:
         return replace(cls(scene=scene, **base[scene]), **overrides)
 
 
+# Scene families: (scene, SceneConfig overrides) — docs/sim.md "Scene families".
+FAMILIES = {
+    "countryside": ("countryside", {}),
+    "suburb": ("suburb", {}),
+    "flat-shoulder": ("countryside", dict(shoulder="flat", indistinct_fraction=0.0)),
+    "low-shoulder": ("countryside", dict(shoulder="lower", indistinct_fraction=0.0)),
+    "flush-yards": ("suburb", dict(flush_lots=True)),
+    "flush-country": ("countryside", dict(flush_lots=True)),
+    "divided": ("countryside", dict(divided=True, road_width=(7.0, 12.0))),
+    "parked": ("suburb", dict(two_lane=True, parked_per_km=80.0)),
+    "curves-crests": ("countryside", dict(min_radius=45.0, relief=2.5)),
+    "bare-road": ("suburb", dict(surface="bare")),
+}
+
+
+def family_config(family: str, **overrides) -> "SceneConfig":
+    """The SceneConfig of a scene family (any field can still be overridden)."""
+    if family not in FAMILIES:
+        raise ValueError(f"family: must be one of {tuple(FAMILIES)}, got {family!r}")
+    scene, base = FAMILIES[family]
+    return SceneConfig.for_scene(scene, **dict(base, **overrides))
+
+
 # Per-side cross-section columns and per-s centre columns of the parameter tables.
 # The first _SIDE_LERP / _MID_LERP columns shape the surface and are interpolated linearly in
 # s; the others vary slowly and are looked up at the nearest 0.1 m row.
 _SIDE = ("edge", "hb", "rb", "tb", "fb", "drv", "hc", "wsw", "order", "D", "wd", "zfar",
-         "etree", "htree", "q", "dirt", "swcol")
-_MID = ("zc", "cf", "m", "bare", "rd", "t1", "t2", "t3", "t4", "loose", "ridge", "grit")
+         "etree", "htree", "q", "dirt", "swcol", "flush", "mat", "ddep")
+_MID = ("zc", "cf", "m", "bare", "rd", "t1", "t2", "t3", "t4", "loose", "ridge", "grit", "mh", "mhb")
 _SIDE_LERP, _MID_LERP = 6, 1
 SI = {k: i for i, k in enumerate(_SIDE)}
 MI = {k: i for i, k in enumerate(_MID)}
@@ -106,6 +142,9 @@ GRAVEL = np.array([0.42, 0.38, 0.33], np.float32)
 DIRT = np.array([0.40, 0.37, 0.33], np.float32)
 SPRUCE = np.array([0.03, 0.055, 0.035], np.float32)
 GRIT = np.array([0.22, 0.18, 0.14], np.float32)
+SAND = np.array([0.50, 0.42, 0.30], np.float32)
+LOT_ALBEDO = np.array([[0, 0, 0], SAND, GRAVEL * 0.9, ASPHALT * 1.6, ASPHALT * 0.55,
+                       ROAD_SNOW * 1.12], np.float32)
 
 
 class SDGrid:
@@ -179,6 +218,9 @@ class World:
         self.nt = int(np.ceil(length / self.DT)) + 2
         self.st = np.arange(self.nt) * self.DT
         self.two_lane = bool(rng.random() < cfg.two_lane_prob) if cfg.two_lane is None else cfg.two_lane
+        self.divided = bool(cfg.divided)
+        if self.divided:
+            self.two_lane = True
         self._centreline(rng, streams)
         noise_rng = streams("noise")
         self.noise = [ValueNoise2D(noise_rng) for _ in range(6)]
@@ -262,6 +304,8 @@ class World:
         side = np.zeros((2, n, len(_SIDE)), np.float32)
 
         amp = (1.2, 0.2) if sub else (2.2, 0.35)
+        if cfg.relief != 1.0:  # crests: the short-wave part grows faster than the long one
+            amp = (amp[0] * cfg.relief, amp[1] * cfg.relief ** 2)
         mid[:, MI["zc"]] = amp[0] * S(150.0) + amp[1] * S(60.0)
         mid[:, MI["cf"]] = rng.uniform(0.015, 0.03)
         wlo, whi = cfg.road_width
@@ -272,27 +316,43 @@ class World:
         width = np.clip(wmean + 0.45 * S(90.0), wlo, whi)
         asym = 0.15 * S(70.0)
         half = np.stack([width / 2 + asym, width / 2 - asym])  # left, right
+        if self.divided:  # one lane per carriageway, a snowbank (median) between them
+            drng = streams("divided")
+            cw = np.clip(drng.uniform(3.5, 4.3) + 0.2 * S(90.0), 3.2, 4.6)
+            mh = np.clip(drng.uniform(1.0, 2.0) + 0.25 * S(80.0), 0.7, 2.4)
+            mid[:, MI["mh"]] = mh
+            mid[:, MI["mhb"]] = np.clip(drng.uniform(0.3, 0.9) + 0.15 * S(40.0), 0.2, 1.1)
+            half = np.stack([mh + cw, mh + cw])
         self.half_smooth = half  # edge distances without the plough wiggle
         for k in range(2):
             side[k, :, SI["edge"]] = half[k] + 0.09 * S(3.0) + 0.04 * S(1.3)
-        if self.two_lane:
+        if self.divided:
+            c_r, c_l = -(mh + cw / 2), mh + cw / 2
+            tracks = (c_r - 0.85, c_r + 0.85, c_l - 0.85, c_l + 0.85)
+        elif self.two_lane:
             c_r, c_l = -half[1] / 2, half[0] / 2
             tracks = (c_r - 0.85, c_r + 0.85, c_l - 0.85, c_l + 0.85)
         else:
             c_r = np.full(n, -0.35)
             tracks = (c_r - 0.85, c_r + 0.85, np.full(n, 1e3), np.full(n, 1e3))
         self.lane_center_r = c_r
+        self.lane_center_l = c_l if self.two_lane else None
         for name, t in zip(("t1", "t2", "t3", "t4"), tracks):
             mid[:, MI[name]] = t
         surface = cfg.surface or rng.choice(["snowy", "mixed", "slushy"], p=[0.4, 0.35, 0.25])
         self.surface_kind = str(surface)
-        m0 = {"snowy": 0.08, "mixed": 0.45, "slushy": 0.8}[self.surface_kind]
+        m0 = {"snowy": 0.08, "mixed": 0.45, "slushy": 0.8, "bare": 1.0}[self.surface_kind]
         mid[:, MI["m"]] = np.clip(m0 + 0.28 * S(45.0) + 0.1 * S(12.0), 0.0, 1.0)
         mid[:, MI["bare"]] = np.clip(mid[:, MI["m"]] - 0.25 + 0.35 * S(25.0), 0.0, 1.0)
         mid[:, MI["rd"]] = np.clip(rng.uniform(0.004, 0.015) * (1 + 0.5 * S(30.0)), 0.002, 0.025)
-        if self.two_lane and rng.random() < 0.35:  # a low slush ridge between the lanes in places
+        if self.surface_kind == "bare":  # bare-road season: asphalt almost everywhere
+            mid[:, MI["bare"]] = np.clip(0.85 + 0.3 * S(25.0), 0.0, 1.0)
+            mid[:, MI["rd"]] *= 0.3  # no ruts in snow, only wear
+        if self.two_lane and rng.random() < 0.35 and not self.divided:  # a low slush ridge between the lanes in places
             mid[:, MI["ridge"]] = np.clip(rng.uniform(0.005, 0.02) * (0.2 + S(60.0)), 0.0, 0.025)
         mid[:, MI["loose"]] = np.clip(0.5 + 0.5 * S(35.0), 0.0, 1.0)
+        if self.surface_kind == "bare":
+            mid[:, MI["loose"]] *= 0.3
         # sanded stretches: grit speckles the packed snow (Finnish winter maintenance)
         mid[:, MI["grit"]] = np.clip(0.35 + 0.6 * Smooth1D(streams("grit"), L, 40.0)(s), 0.0, 1.0)
 
@@ -312,6 +372,9 @@ class World:
             side[k, :, SI["tb"]] = 0.3 + 0.4 * q
             side[k, :, SI["fb"]] = 1.4 - 0.3 * q
             side[k, :, SI["dirt"]] = np.clip(mid[:, MI["m"]] * (0.6 + 0.4 * S(15.0)), 0, 1) * q
+            if not sub and cfg.shoulder != "bank":
+                self._shoulder(side[k], streams(f"shoulder{k}"), S)
+                continue
             if not sub:
                 side[k, :, SI["D"]] = rng.uniform(0.3, 0.7) * (0.75 + 0.25 * S(50.0))
                 side[k, :, SI["wd"]] = rng.uniform(1.8, 3.0) * (0.85 + 0.15 * S(40.0))
@@ -355,12 +418,32 @@ class World:
         self.mid = np.ascontiguousarray(mid.T)  # (K_mid, n)
         self.side = np.ascontiguousarray(side.transpose(2, 0, 1).reshape(len(_SIDE), 2 * n))
 
+    def _shoulder(self, side, rng, S):
+        """Flat or slightly lower shoulders (countryside): an edge step of 0-5 cm (up for
+        ``flat``, down for ``lower``) of untouched snow, then a ditch right at the edge or
+        (flat only, on some stretches) an open snowfield level with or below the road."""
+        n = side.shape[0]
+        step = np.clip(rng.uniform(0.0, 0.05) + 0.015 * S(30.0), 0.0, 0.05)
+        side[:, SI["hb"]] = -step if self.cfg.shoulder == "lower" else step
+        side[:, SI["q"]] = 1.0  # untouched snow colour, not the road's
+        side[:, SI["dirt"]] = 0.0
+        side[:, SI["rb"]] = rng.uniform(0.3, 0.8)
+        side[:, SI["tb"]] = rng.uniform(0.2, 0.6)
+        side[:, SI["fb"]] = rng.uniform(0.2, 0.5)
+        ditch = np.ones(n, np.float32) if self.cfg.shoulder == "lower" else (S(120.0) > -0.2).astype(np.float32)
+        side[:, SI["D"]] = rng.uniform(0.3, 0.7) * (0.75 + 0.25 * S(50.0)) * ditch
+        side[:, SI["wd"]] = rng.uniform(1.8, 3.0) * (0.85 + 0.15 * S(40.0)) * ditch
+        side[:, SI["zfar"]] = np.clip(rng.uniform(-0.3, 0.0) + 0.1 * S(60.0), -0.4, 0.03)
+        side[:, SI["etree"]] = 35.0 + 60.0 * (1 + S(80.0))
+        side[:, SI["htree"]] = rng.uniform(13.0, 20.0) + 2.0 * S(50.0)
+
     def _driveways(self, streams):
         """Lots along each side (suburb) or field entrances (countryside): drv = 1 on driveways."""
         drv = self.side[SI["drv"]].reshape(2, self.nt)
         s = self.st
         for k in range(2):
             rng = streams(f"lots{k}")
+            frng = streams(f"flush{k}") if self.cfg.flush_lots else None
             pos = rng.uniform(0, 20)
             while pos < self.length - 5:
                 if self.cfg.scene == "suburb":
@@ -374,10 +457,27 @@ class World:
                     w = rng.uniform(2.8, 4.2)
                     a = pos + rng.uniform(1.0, max(1.5, lot - w - 1.0))
                     b = a + w
+                    if self.cfg.flush_lots:  # a yard / parking lot of another material
+                        a, b = self._flush_lot(k, pos, lot, frng)
                     drv[k] = np.maximum(drv[k], np.clip(np.minimum(s - a, b - s) / 0.5 + 0.5, 0, 1))
                 self.lots.append((k, pos, pos + lot, a, b))
                 pos += lot
         self.side[SI["drv"]] = drv.reshape(-1)
+
+    def _flush_lot(self, k, pos, lot, rng):
+        """A lot flush with the road (curb, bank, ditch and yard rise cut): 6-18 m along the road,
+        6-14 m deep, of sand, gravel, bare or wet asphalt or packed snow.  Returns (a, b)."""
+        w = rng.uniform(6.0, 18.0)
+        w = min(w, max(lot - 2.0, 3.0))
+        a = pos + rng.uniform(0.5, max(0.6, lot - w - 0.5))
+        b = a + w
+        rows = (self.st >= a - 1.0) & (self.st <= b + 1.0)
+        base = k * self.nt
+        idx = base + np.nonzero(rows)[0]
+        self.side[SI["flush"], idx] = 1.0
+        self.side[SI["mat"], idx] = float(rng.integers(1, len(LOT_MATERIALS)))
+        self.side[SI["ddep"], idx] = rng.uniform(6.0, 14.0)
+        return a, b
 
     # ------------------------------------------------------------------ the surface
     def _gather(self, s, d):
@@ -433,9 +533,14 @@ class World:
         rough = f32(0.008) * n_a + f32(0.003) * n_b
         loose = f32(0.02) * M("loose") * smoothstep((e + f32(0.6)) * f32(1 / 0.6))
         z_road = -cf * ad - M("rd") * rut + rough + loose
+        if self.divided:  # the median snowbank between the carriageways
+            mh = M("mh")
+            med = smoothstep((mh - ad) * f32(1 / 0.7))
+            z_road = z_road + M("mhb") * med * (f32(1.0) + f32(0.06) * n_a)
         # --- beyond the edge: curb, bank, ditch, far ground (field or yard), forest
         drv = P("drv")
         keep = 1.0 - smoothstep((drv - f32(0.3)) * f32(2.5))
+        flat = 1.0 - smoothstep((drv * P("flush") - f32(0.3)) * f32(2.5))  # flush lots: no ditch, no rise
         b0, bank_w, sw0, ditch0, far0 = self.layout(sp)
         xb = e - b0
         rb, tb = P("rb"), P("tb")
@@ -448,7 +553,8 @@ class World:
         ramp = smoothstep((e - far0) * f32(0.5))
         undul = f32(0.3) * np.sin(s32 * f32(0.041) + f32(1.3) * np.sin(e * f32(0.023))) * np.sin(
             e * f32(0.057) + f32(0.7)) * smoothstep((e - far0) * f32(0.125))
-        z_off = z_curb + z_bank - P("D") * sd * sd + (P("zfar") - z_curb) * ramp + undul - cf * edge
+        z_off = (z_curb + z_bank - (P("D") * flat) * sd * sd + (P("zfar") * flat - z_curb) * ramp
+                 + undul * flat - cf * edge)
         etree = P("etree")
         in_forest = e >= etree
         if in_forest.any():
@@ -461,10 +567,13 @@ class World:
         cls[(e >= ditch0) & (e < far0) & (P("wd") > 0.05)] = DITCH
         cls[(xb >= 0) & (xb < bank_w)] = BANK
         cls[(e >= sw0) & (e < sw0 + P("wsw")) & (P("wsw") > 0.05)] = SIDEWALK
-        on_drive = (drv > 0.5) & (e < far0 + (6.0 if self.cfg.scene == "suburb" else 4.0))
-        cls[on_drive & (cls != SIDEWALK)] = DRIVEWAY
+        depth = np.where(P("flush") > 0.5, P("ddep"), f32(6.0 if self.cfg.scene == "suburb" else 4.0))
+        on_drive = (drv > 0.5) & (e < far0 + depth)
+        cls[on_drive & ((cls != SIDEWALK) | (P("flush") > 0.5))] = DRIVEWAY  # a flush lot covers its sidewalk
         cls[in_forest] = FOREST
         cls[e < 0] = ROAD
+        if self.divided:
+            cls[(e < 0) & (ad < M("mh"))] = BANK
         return z, cls
 
     def height(self, s, d) -> np.ndarray:
@@ -514,6 +623,8 @@ class World:
             mid, _ = self._gather(ss, dd)
             m = np.clip(mid[MI["m"]] + 0.18 * nz[4].fbm(ss / 9.0, dd / 3.0, 3), 0, 1)
             base = ROAD_SNOW + (SLUSH - ROAD_SNOW) * col(m)
+            if self.surface_kind == "bare":  # bare-road season: grey asphalt, a little slush
+                base = ASPHALT * 1.5 + (SLUSH - ASPHALT * 1.5) * col(0.25 * (1.0 - m) + 0.1)
             base = base + (GRIT - base) * col(grit_cover(ss, dd, fp, mid[MI["grit"]] * (1.0 - m)))
             streak = 0.22 * nz[0].fbm(ss / 2.5, dd / 0.25, 3, footprint=fp / 0.25)
             grain = 0.05 * nz[1].fbm(ss / 0.3, dd / 0.3, 2, footprint=fp / 0.3)
@@ -560,6 +671,13 @@ class World:
                 bank = snow * (1 - 0.12 * (1 - q))
             dirt = col(sp[SI["dirt"]]) * smoothstep(1.0 - e / 0.8) * col(0.6 + 0.4 * nz[3](s[i] / 1.5, d[i] / 0.3))
             out[i] = bank + (DIRT - bank) * np.clip(dirt, 0, 1)
+            if self.divided:  # the median: ploughed snow, a little dirt at its feet
+                mid, _ = self._gather(s[i], d[i])
+                on_med = np.abs(d[i]) < mid[MI["mh"]] + 0.05
+                if on_med.any():
+                    j = i[on_med]
+                    foot = col(smoothstep(1.0 - (mid[MI["mh"]][on_med] - np.abs(d[j])) / 0.5))
+                    out[j] = snow[on_med] + (DIRT - snow[on_med]) * foot * 0.35
         for c in (DITCH, YARD, FIELD):
             i = np.nonzero(cls == c)[0]
             if len(i):
@@ -578,6 +696,14 @@ class World:
         if len(i):
             base, m, streak, grain, _ = road_base(i)
             out[i] = (base * 0.7 + GRAVEL * 0.3) * (1.0 + streak + grain)
+            _, sp = self._gather(s[i], d[i])
+            mat = sp[SI["mat"]].astype(np.int64)
+            lot = (mat > 0) & (sp[SI["flush"]] > 0.5)
+            if lot.any():  # flush lots: their own material, grain, no tyre tracks
+                j = i[lot]
+                g = 0.12 * nz[1].fbm(s[j] / 0.4, d[j] / 0.4, 2, footprint=fp_all[j] / 0.4)
+                blot = 0.1 * nz[4].fbm(s[j] / 3.0, d[j] / 3.0, 2)
+                out[j] = LOT_ALBEDO[mat[lot]] * col(1.0 + g + blot)
         i = np.nonzero(cls == FOREST)[0]
         if len(i):
             _, sp = self._gather(s[i], d[i])
@@ -608,6 +734,7 @@ class World:
             "bank_height": sp[SI["hb"]] * keep, "distinct": sp[SI["q"]],
             "curb": sp[SI["hc"]] * keep, "sidewalk_start": sw0, "sidewalk_width": sp[SI["wsw"]],
             "ditch_depth": sp[SI["D"]], "far_start": far0, "driveway": sp[SI["drv"]],
+            "flush": sp[SI["flush"]], "material": sp[SI["mat"]],
         }
 
     def place(self, s: float, d: float) -> tuple[np.ndarray, float]:

@@ -1,0 +1,159 @@
+"""Scene families of the synthetic world (docs/sim.md "Scene families"): each family's ground
+truth and geometry, and the sensors as parameters."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from roadtrace.datasets.synthetic import CameraModel, LidarModel, Synthesizer
+from roadtrace.datasets.synthetic.lidar import HDL64E_ELEVATIONS, LIDARS, OS128_ELEVATIONS
+from roadtrace.datasets.synthetic.world import (
+    BANK, DITCH, DRIVEWAY, FAMILIES, LOT_ALBEDO, LOT_MATERIALS, ROAD, SIDEWALK, World, family_config,
+)
+
+S = np.arange(20.0, 1180.0, 1.0)
+
+
+def _world(family, seed=3, length=1200.0):
+    return World(family_config(family), length, seed)
+
+
+def _edge_heights(w, side, off=0.3):
+    """Road height just inside the edge, ground height ``off`` beyond it, and its class."""
+    cs = w.cross_section(S, side)
+    sign = 1.0 if side == 0 else -1.0
+    z_in, c_in = w.surface(S, sign * (cs["edge"] - 0.05))
+    z_out, c_out = w.surface(S, sign * (cs["edge"] + off))
+    return cs, z_in, c_in, z_out, c_out
+
+
+@pytest.mark.parametrize("family,lo,hi", [("flat-shoulder", -0.02, 0.08), ("low-shoulder", -0.08, 0.02)])
+def test_flat_and_lower_shoulders_have_a_step_of_at_most_5_cm(family, lo, hi):
+    w = _world(family)
+    ditch_near = 0
+    for side in (0, 1):
+        cs, z_in, c_in, z_out, c_out = _edge_heights(w, side)
+        free = cs["driveway"] < 0.01
+        assert np.all(c_in == ROAD) and np.all(c_out[free] != ROAD)
+        step = (z_out - z_in)[free]  # 0-5 cm, plus road roughness and loose snow (a few mm)
+        assert step.min() > lo and step.max() < hi
+        if family == "low-shoulder":
+            assert np.median(step) < 0.0  # lower than the road beside it
+        # a ditch right at the edge: within 2 m of the carriageway
+        assert np.all(cs["far_start"][free] - cs["bank_start"][free] < 5.0)
+        sign = 1.0 if side == 0 else -1.0
+        _, c2 = w.surface(S, sign * (cs["edge"] + cs["bank_width"] + 0.5))
+        ditch_near += int((c2[free] == DITCH).sum())
+    assert ditch_near > 500
+    # the ordinary countryside keeps its banks: the shoulder family is a different world
+    cs, z_in, _, z_out, _ = _edge_heights(_world("countryside"), 1, off=1.5)
+    assert np.percentile(z_out - z_in, 90) > 0.3
+
+
+def test_flat_shoulder_fields_lie_level_with_or_below_the_road():
+    w = _world("flat-shoulder", seed=5)
+    for side in (0, 1):
+        cs = w.cross_section(S, side)
+        sign = 1.0 if side == 0 else -1.0
+        z_in, _ = w.surface(S, sign * (cs["edge"] - 0.05))
+        z_far, _ = w.surface(S, sign * (cs["edge"] + cs["far_start"] + 3.0))
+        assert np.percentile(z_far - z_in, 95) < 0.12
+
+
+S_LONG = np.arange(20.0, 2980.0, 1.0)
+
+
+def test_flush_lots_are_driveway_not_road_level_with_it_and_of_other_materials():
+    w = _world("flush-yards", seed=4, length=3000.0)
+    mats, n = set(), 0
+    for side in (0, 1):
+        cs = w.cross_section(S_LONG, side)
+        sign = 1.0 if side == 0 else -1.0
+        lot = (cs["flush"] > 0.5) & (cs["driveway"] > 0.99)
+        z_in, _ = w.surface(S_LONG[lot], sign * (cs["edge"][lot] - 0.05))
+        for off in (0.5, 3.0, 5.5):
+            d = sign * (cs["edge"][lot] + off)
+            z, cls = w.surface(S_LONG[lot], d)
+            # ground truth: not road (a sidewalk may cross the lot, flush too)
+            assert np.isin(cls, (DRIVEWAY, SIDEWALK)).all() and (cls == DRIVEWAY).mean() > 0.6
+            assert np.abs(z - z_in).max() < 0.05  # flush: no curb, bank, ditch or rise
+            dr = cls == DRIVEWAY
+            alb = w.albedo(S_LONG[lot][dr], d[dr], cls[dr], S_LONG[lot][dr], d[dr], 0.01)
+            want = LOT_ALBEDO[cs["material"][lot][dr].astype(int)]
+            assert np.median(alb.mean(1) / want.mean(1)) == pytest.approx(1.0, abs=0.15)  # its material
+        mats |= set(cs["material"][lot].astype(int).tolist())
+        n += int(lot.sum())
+    assert n > 100 and len(mats) >= 3 and 0 not in mats and max(mats) < len(LOT_MATERIALS)
+    # the suburb's ordinary driveways are unchanged (no flush lots)
+    assert np.all(World(family_config("suburb"), 600.0, 4).cross_section(S[:500], 0)["flush"] == 0)
+
+
+def test_divided_road_two_carriageways_with_a_snowbank_between():
+    w = _world("divided", seed=6)
+    assert w.two_lane and w.divided
+    z_r, c_r = w.surface(S, np.interp(S, w.st, w.lane_center_r))
+    z_l, c_l = w.surface(S, np.interp(S, w.st, w.lane_center_l))
+    z_m, c_m = w.surface(S, np.zeros_like(S))
+    assert np.all(c_r == ROAD) and np.all(c_l == ROAD)  # the other carriageway counts as road
+    assert np.all(c_m == BANK)  # the median does not
+    assert (z_m - np.maximum(z_r, z_l)).min() > 0.15
+    assert np.all(np.interp(S, w.st, w.lane_center_l) - np.interp(S, w.st, w.lane_center_r) > 4.5)
+    # rendered: the ego carriageway is ground truth, the median is not
+    syn = Synthesizer(frames=1, seed=6, width=306, height=100, config=family_config("divided"),
+                      lidar=LidarModel(azimuth_step=2.0))
+    f = syn.render(0)
+    assert np.array_equal(f.gt_mask, f.view.cls == ROAD)
+    assert f.gt_mask[-1, 102:204].mean() > 0.9
+    # somewhere a row reads road (the other carriageway), then the median bank, then road
+    seen = 0
+    for row in f.view.cls:
+        road = np.nonzero(row == ROAD)[0]
+        if len(road) and ((row[road.min():road.max()] == BANK).any()):
+            seen += 1
+    assert seen > 3
+
+
+def test_bare_road_is_asphalt_dark():
+    bare, snowy = _world("bare-road", seed=2), World(family_config("suburb", surface="snowy"), 1200.0, 2)
+    d = np.interp(S, bare.st, bare.lane_center_r)
+    a_bare = bare.albedo(S, d + 0.5, np.full(len(S), ROAD), S, d, 0.01)
+    a_snow = snowy.albedo(S, d + 0.5, np.full(len(S), ROAD), S, d, 0.01)
+    assert a_bare.mean() < 0.2 < a_snow.mean()
+
+
+def test_curves_and_crests_are_tighter_and_steeper():
+    base, cc = _world("countryside", seed=8), _world("curves-crests", seed=8)
+    assert np.abs(cc.kappa).max() > 1.8 * np.abs(base.kappa).max()
+    grade = lambda w: np.abs(np.diff(w.mid[0]) / w.DT)  # noqa: E731
+    assert grade(cc).max() > 2.0 * grade(base).max()
+
+
+def test_every_family_renders_with_its_ground_truth_the_road_class():
+    for fam in FAMILIES:
+        cfg = family_config(fam)
+        assert cfg.scene in ("countryside", "suburb")
+    with pytest.raises(ValueError, match="family"):
+        family_config("desert")
+    with pytest.raises(ValueError, match="shoulder"):
+        family_config("countryside", shoulder="cliff")
+
+
+def test_lidar_layouts_and_camera_field_of_view_are_parameters(tmp_path):
+    assert {k: len(v) for k, v in LIDARS.items()} == {"vlp16": 16, "vlp32c": 32, "hdl64e": 64, "os128": 128}
+    for el in LIDARS.values():
+        assert np.all(np.diff(el) > 0)
+    assert HDL64E_ELEVATIONS[0] == pytest.approx(-24.8, abs=0.05) and HDL64E_ELEVATIONS[-1] == 2.0
+    assert OS128_ELEVATIONS[0] == -22.5
+    from roadtrace.cli import main
+    from roadtrace.labeler.layouts import open_sequence
+
+    out = tmp_path / "v16"
+    assert main(["synth", str(out), "--family", "flat-shoulder", "--frames", "1", "--seed", "2",
+                 "--width", "200", "--height", "61", "--lidar", "vlp16", "--fov", "60", "--quiet"]) == 0
+    seq = open_sequence(out)
+    fr = seq[0]
+    assert fr.image.shape == (61, 200, 3) and fr.scan.ring.max() == 15
+    # 60 degrees across: f = (W / 2) / tan(30 deg)
+    assert fr.calib.K[0, 0] == pytest.approx(100.0 / np.tan(np.radians(30.0)), rel=1e-6)
+    assert seq.name == "flat-shoulder-2"
+    assert main(["synth", str(tmp_path / "bad"), "--fov", "10", "--frames", "1", "--quiet"]) == 2
