@@ -43,6 +43,9 @@ class LabelerConfig:
     # --- 7. height label ---------------------------------------------------------------------
     height_label_std: float = 0.1  # sigma_H, m
     max_radial_dist: float = 5.0  # m
+    # Extension (None = the method): points more than this far below their ring's centre
+    # also lose height label (ditches, fields and shoulders lower than the road), in m.
+    height_downward_tolerance: float | None = None
     # --- 8. gradient label -------------------------------------------------------------------
     gradient_label_std: float = 0.02  # sigma_G, m
     gradient_threshold: bool = True  # False: eps forced to 0 (ablation "no thresholding")
@@ -76,6 +79,14 @@ class LabelerConfig:
     camera_negative_threshold: float = 0.2  # l_lidar <= this: a negative patch
     camera_negative_top_rows: float = 0.15  # share of the patch rows, from the top, negative
     camera_ridge: float = 0.01  # ridge penalty, relative to the mean feature variance
+    # Against copying the lidar's mistakes (labeler.camera.discriminant; off = as before):
+    # "appearance": lidar positives only where a trajectory-vs-negatives model calls them road
+    # (score > camera_filter_margin); "both": also drop lidar negatives that look like the
+    # trajectory.  camera_side_negatives k > 0: patches more than k trajectory widths beside
+    # the trajectory (in its rows) are negatives too.
+    camera_positive_filter: str = "none"
+    camera_filter_margin: float = 0.0
+    camera_side_negatives: float = 0.0
     # --- 12. fusion --------------------------------------------------------------------------
     fusion_mode: str = "mean"  # "mean" (paper) | "confidence" (lidar weighs |2 l - 1|)
     # --- 13. dense CRF -----------------------------------------------------------------------
@@ -127,13 +138,14 @@ _UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold",
 _NON_NEGATIVE = {
     "height_filter_threshold", "distance_filter_threshold", "occlusion_filter_pixel_threshold",
     "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",
-    "crop_start", "camera_ridge",
+    "crop_start", "camera_ridge", "camera_side_negatives",
 }
 _CHOICES = {
     "occlusion_policy": ("stop", "discard"),
     "crf_mode": ("full", "fast"),
     "camera_scoring": ("discriminant", "prototype", "kmeans", "knn"),
     "camera_reference_rule": ("relative", "paper"),
+    "camera_positive_filter": ("none", "appearance", "both"),
     "camera_negatives": ("lidar+top", "lidar", "top"),
     "features_normalization": ("tf", "imagenet"),
     "fusion_mode": ("mean", "confidence"),
@@ -155,6 +167,8 @@ def _validate(cfg: LabelerConfig) -> None:
         if f.name in _UNIT_INTERVAL and not 0 <= v <= 1:
             raise ConfigError(f"{f.name}: must be in [0, 1], got {v}")
     _validate_camera(cfg)
+    if cfg.height_downward_tolerance is not None and cfg.height_downward_tolerance < 0:
+        raise ConfigError(f"height_downward_tolerance: must be >= 0 or null, got {cfg.height_downward_tolerance}")
     if cfg.occlusion_range_margin is not None and cfg.occlusion_range_margin < 0:
         raise ConfigError(f"occlusion_range_margin: must be >= 0 or null, got {cfg.occlusion_range_margin}")
     if not 0 < cfg.crf_scale <= 1:

@@ -57,13 +57,22 @@ def height_label(
     rng_c: np.ndarray,
     height_label_std: float,
     max_radial_dist: float,
+    downward_tolerance: float | None = None,
 ) -> np.ndarray:
     """l_h = exp(-H^2 / sigma_H^2), H = max(z - z_c, 0); 0 where |range - range_c| > max.
 
     All arguments broadcast per point: ``z``, ``rng`` (3-D range) of the point and
     ``z_c``, ``rng_c`` of its ring's centre.
+
+    ``downward_tolerance`` t (an extension, the paper's off-road future work; None = the
+    method): points more than t below their ring's centre count too, H = max(z - z_c, 0) +
+    max(z_c - z - t, 0), so ditches and fields lower than the road stop looking like road
+    (t absorbs the crossfall and the ruts).
     """
-    H = np.maximum(np.asarray(z, float) - z_c, 0.0)
+    dz = np.asarray(z, float) - z_c
+    H = np.maximum(dz, 0.0)
+    if downward_tolerance is not None:
+        H = H + np.maximum(-dz - downward_tolerance, 0.0)
     l_h = np.exp(-(H * H) / (height_label_std * height_label_std))
     return np.where(np.abs(np.asarray(rng, float) - rng_c) > max_radial_dist, 0.0, l_h)
 
@@ -483,7 +492,7 @@ def lidar_labels(
         if "height" in comps:
             l_h[sel] = height_label(
                 p[:, 2], np.linalg.norm(p, axis=1), c[grp, 2], np.linalg.norm(c, axis=1)[grp],
-                cfg.height_label_std, cfg.max_radial_dist,
+                cfg.height_label_std, cfg.max_radial_dist, cfg.height_downward_tolerance,
             )
         sw.lap("7 height")
         if "gradient" in comps:

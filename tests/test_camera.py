@@ -305,8 +305,10 @@ def test_dinov2_from_config_through_the_camera_labeler(tmp_path):
     mask = np.zeros((400, 1224), bool)
     mask[200:, 300:900] = True  # ~14 x 43 = 600 patches >= 200
     res = cam.label(img, mask)
-    assert res.source == "current" and res.min_feats == 200
+    assert res.source == "current" and res.min_feats == 16  # first frame: nothing remembered
     assert res.label.shape == (400, 1224) and np.isfinite(res.label).all()
+    # then the paper's 200 on its own grid (half of the 602 remembered patches is more)
+    assert cam.label(img, mask).min_feats == 200
 
 
 def test_dinov2_checkpoint_errors_name_the_path(tmp_path):
@@ -695,3 +697,41 @@ def test_camera_labels_a_small_image_with_a_short_trajectory():
     res = cam.label_from_features(f, traj, (H, W))
     assert res.source == "current" and res.n_trajectory_patches == 36
     assert res.patch_label[3:, 20:34].mean() > 0.8 and res.patch_label[:2].mean() < 0.2
+
+
+def test_side_negatives_lie_k_trajectory_widths_beside_it():
+    from roadtrace.labeler.camera.discriminant import side_negatives
+
+    traj = np.zeros((4, 20), bool)
+    traj[2, 8:10] = True  # width 2: negatives left of 8 - 4 = 4 and right of 9 + 4 = 13
+    traj[3, 7:11] = True  # width 4: left of 7 - 8 < 0 (none) and right of 10 + 8 = 18
+    neg = side_negatives(traj, 2.0)
+    np.testing.assert_array_equal(np.nonzero(neg[2])[0], [0, 1, 2, 3, 14, 15, 16, 17, 18, 19])
+    np.testing.assert_array_equal(np.nonzero(neg[3])[0], [19])
+    assert not neg[:2].any()  # rows the trajectory does not cross
+    assert not side_negatives(traj, 0.0).any()
+
+
+def test_appearance_filter_keeps_the_lidar_from_teaching_its_mistakes():
+    """The lidar calls a snow shoulder (left of the road) road with confidence, as on a flat
+    shoulder; the filter keeps only lidar positives that look like the trajectory."""
+    f, road = _snow_scene()
+    H, W = 40, 60
+    traj = np.zeros((H, W), bool)
+    traj[30:, 24:36] = True
+    lidar = np.zeros((H, W), np.float32)
+    lidar[:, 20:40] = 1.0
+    lidar[10:, 0:20] = 1.0  # the mistake: the whole left bank (patch columns 0-9) called road
+    lidar[:10] = np.nan
+    shoulder = np.zeros((20, 30), bool)
+    shoulder[5:, 0:10] = True
+    base = LabelerConfig(min_refrence_feats=10)
+    plain = CameraLabeler(backbone=object(), config=base, min_feats_rule="count")
+    assert plain.label_from_features(f, traj, lidar=lidar).patch_label[shoulder].mean() > 0.4
+    cam = CameraLabeler(backbone=object(), config=base.replace(camera_positive_filter="appearance"),
+                        min_feats_rule="count")
+    res = cam.label_from_features(f, traj, lidar=lidar)
+    assert res.patch_label[shoulder].mean() < 0.2
+    assert res.patch_label[5:, 10:20].mean() > 0.8  # the rest of the road stays road
+    with pytest.raises(Exception, match="camera_positive_filter"):
+        LabelerConfig(camera_positive_filter="sometimes")

@@ -348,3 +348,18 @@ def test_fewer_rings_than_expected_and_a_mismatched_trajectory(road):
     _, other_traj, _ = road
     with pytest.raises(ValueError, match="traj"):
         lidar_labels(frame, other_traj, CFG)
+
+
+def test_downward_tolerance_makes_points_below_the_road_lose_height_label():
+    from roadtrace.labeler.lidar import height_label
+
+    z = np.array([0.0, 0.05, -0.1, -0.4, -0.6])
+    rng = np.full(5, 10.0)
+    up_only = height_label(z, rng, 0.0, 10.0, 0.1, 5.0)
+    np.testing.assert_allclose(up_only[[2, 3, 4]], 1.0)  # the method: lower is road
+    down = height_label(z, rng, 0.0, 10.0, 0.1, 5.0, downward_tolerance=0.15)
+    np.testing.assert_allclose(down[:3], up_only[:3])  # within the tolerance: unchanged
+    np.testing.assert_allclose(down[3:], np.exp(-np.array([0.25, 0.45]) ** 2 / 0.01))
+    from roadtrace.labeler.config import ConfigError, LabelerConfig
+    with pytest.raises(ConfigError, match="height_downward_tolerance"):
+        LabelerConfig(height_downward_tolerance=-1.0)

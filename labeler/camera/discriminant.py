@@ -19,6 +19,18 @@ background, so l_cam is about 0.98 / 0.02 on the training classes and 0.5 on the
 boundary).  The camera then labels what the lidar does not reach (beyond its range, its
 field of view, under it) and disagrees with it where the appearance says otherwise.
 
+Two options against copying the lidar's mistakes (off by default; docs/camera-tuning.md):
+
+* ``appearance_filter`` (``camera_positive_filter``): a first model is fitted on the trajectory
+  alone against the negatives; lidar-given positives are kept only where that model also
+  calls them road (score > ``margin``), i.e. where they look like the driven surface.  With
+  ``"both"`` lidar-given negatives that score as high as the trajectory (> 1 - margin) are
+  dropped too.
+* ``side_negatives`` (``camera_side_negatives`` k > 0): in every patch row the trajectory
+  crosses, the patches more than k trajectory widths beside it are negative (a lane is about
+  one trajectory wide; the road rarely extends more than two lanes beside the ego track).
+  Gives the camera alone (no lidar) negative evidence below the top rows.
+
 All functions are pure and vectorised; ``CameraLabeler`` (``labeler.camera.label``) holds the
 model of the last frame that had enough samples (the 200-rule, counted on the positives).
 """
@@ -87,6 +99,52 @@ def training_patches(
                 neg |= lp <= negative_threshold
     if negatives in ("lidar+top", "top"):
         neg[: int(round(top_rows * traj.shape[0]))] = True
+    return pos, neg & ~pos
+
+
+POSITIVE_FILTERS = ("none", "appearance", "both")
+
+
+def side_negatives(trajectory: np.ndarray, k: float) -> np.ndarray:
+    """(h, w) bool: in each row the trajectory crosses, patches more than ``k`` times the row's
+    trajectory width left of its leftmost or right of its rightmost patch."""
+    traj = np.asarray(trajectory, bool)
+    h, w = traj.shape
+    out = np.zeros((h, w), bool)
+    if k <= 0:
+        return out
+    rows = traj.any(axis=1)
+    if not rows.any():
+        return out
+    left = np.argmax(traj, axis=1)
+    right = w - 1 - np.argmax(traj[:, ::-1], axis=1)
+    width = right - left + 1
+    cols = np.arange(w)[None, :]
+    far = (cols < (left - k * width)[:, None]) | (cols > (right + k * width)[:, None])
+    out[rows] = far[rows]
+    return out
+
+
+def appearance_filter(features: np.ndarray, trajectory: np.ndarray, positive: np.ndarray,
+                      negative: np.ndarray, ridge: float = 1e-2, margin: float = 0.0,
+                      which: str = "appearance", min_patches: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """(positive, negative) with the lidar's samples kept only where they look like it.
+
+    A model fitted on the trajectory patches against ``negative`` scores every patch; the
+    positives beyond the trajectory are kept where the score exceeds ``margin``; with
+    ``which="both"`` the negatives that score above ``1 - margin`` (as road-like as the
+    trajectory itself) are dropped too.  Too few trajectory or negative patches: unchanged.
+    """
+    if which not in POSITIVE_FILTERS:
+        raise CameraLabelError(f"camera_positive_filter: must be one of {POSITIVE_FILTERS}, got {which!r}")
+    traj = np.asarray(trajectory, bool)
+    pos, neg = np.asarray(positive, bool), np.asarray(negative, bool)
+    if which == "none" or traj.sum() < min_patches or neg.sum() < min_patches:
+        return pos, neg
+    s0 = ridge_score(features, fit_discriminant(features, traj, neg & ~traj, ridge))
+    pos = traj | (pos & (s0 > margin))
+    if which == "both":
+        neg = neg & ~(s0 > 1.0 - margin)
     return pos, neg & ~pos
 
 

@@ -38,7 +38,9 @@ import cv2
 import numpy as np
 
 from .discriminant import (
+    appearance_filter,
     discriminant_label,
+    side_negatives,
     fit_discriminant,
     patch_label as lidar_patch_label,
     ridge_score,
@@ -266,15 +268,22 @@ class CameraLabeler:
         pos, neg = self._samples(traj, grid, lidar)
         return int(pos.sum()) >= need and int(neg.sum()) >= need
 
-    def _samples(self, traj, grid, lidar) -> tuple[np.ndarray, np.ndarray]:
+    def _samples(self, traj, grid, lidar, features=None) -> tuple[np.ndarray, np.ndarray]:
         c = self.config
         lp = None if lidar is None or c.camera_negatives == "top" else lidar_patch_label(lidar, grid)
-        return training_patches(traj, lp, c.camera_positive_threshold, c.camera_negative_threshold,
-                                c.camera_negative_top_rows, c.camera_negatives)
+        pos, neg = training_patches(traj, lp, c.camera_positive_threshold, c.camera_negative_threshold,
+                                    c.camera_negative_top_rows, c.camera_negatives)
+        if c.camera_side_negatives > 0:
+            neg = (neg | side_negatives(traj, c.camera_side_negatives)) & ~pos
+        if features is not None and lp is not None and c.camera_positive_filter != "none":
+            pos, neg = appearance_filter(features, traj, pos, neg, c.camera_ridge,
+                                         c.camera_filter_margin, c.camera_positive_filter,
+                                         c.camera_min_patches)
+        return pos, neg
 
     def _discriminant(self, f, traj, need, shape, lidar) -> CameraLabel:
         grid = f.shape[:2]
-        pos, neg = self._samples(traj, grid, lidar)
+        pos, neg = self._samples(traj, grid, lidar, f)
         n = int(pos.sum())
         if n >= max(need, 1) and int(neg.sum()) >= max(need, 1):
             self.model = fit_discriminant(f, pos, neg, self.config.camera_ridge)

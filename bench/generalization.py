@@ -1,0 +1,194 @@
+"""Generalization protocol (issue 12): tune on some scene families and seeds, report on others.
+
+    python -m bench.generalization [--out DIR] [--data DIR] [--frames 4] [--width 612 --height 200]
+        [--tune-seeds 1] [--report-seeds 2] [--families a,b,...] [--candidates default,paper-rule,...]
+
+1. Synthesizes every (family, seed) sequence once (``roadtrace synth --family``), cached under
+   ``--data`` by family, seed, size and frame count.
+2. Runs the ablation (every Table-1 row, ``labeler.ablation.run_ablation``) of every candidate
+   configuration (``CANDIDATES``: LabelerConfig overrides) on every sequence, and keeps the
+   TP/FP/FN of each row.
+3. Prints
+   * **per family** (report seeds): every row's IoU of the TP/FP/FN summed over the family's
+     frames, for the default configuration (and each candidate with ``--all-candidates``);
+   * **leave one family out**: for each family F, the candidate with the best C+H+G+CRF IoU
+     summed over the *other* families' *tuning* seeds is chosen, and its rows are reported on
+     F's *report* seeds; the last line sums TP/FP/FN over all held-out families.
+   * the pairings the camera has to win (C+H > H, C+G > G, C+H+G > H+G) per family.
+A choice that wins on one family and loses on another shows up as a different pick per row of
+the leave-one-family-out table; only a candidate picked everywhere is a default.
+Everything (counts included) is written to ``OUT/generalization.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+DEFAULT_FAMILIES = ("countryside", "suburb", "flat-shoulder", "low-shoulder", "flush-yards",
+                    "divided", "parked", "curves-crests", "bare-road")
+# LabelerConfig overrides per candidate (the first is the baseline: the current defaults).
+CANDIDATES = {
+    "default": {},
+    "paper-rule": {"camera_reference_rule": "paper"},
+    "filter": {"camera_positive_filter": "appearance"},
+    "filter-both": {"camera_positive_filter": "both"},
+    "side2": {"camera_side_negatives": 2.0},
+    "filter+side2": {"camera_positive_filter": "appearance", "camera_side_negatives": 2.0},
+    "down0.15": {"height_downward_tolerance": 0.15},
+    "filter+down0.15": {"camera_positive_filter": "appearance", "height_downward_tolerance": 0.15},
+}
+PAIRINGS = (("C+H", "H"), ("C+G", "G"), ("C+H+G", "H+G"), ("C+H+G+CRF", "H+G+CRF"))
+
+
+def iou(c) -> float:
+    tp, fp, fn = c
+    return tp / (tp + fp + fn) if tp + fp + fn else float("nan")
+
+
+def add(acc: dict, rows: dict) -> None:
+    for row, v in rows.items():
+        a = acc.setdefault(row, [0, 0, 0])
+        a[0] += v["tp"]; a[1] += v["fp"]; a[2] += v["fn"]
+
+
+def sequence_dir(data: Path, family: str, seed: int, frames: int, width: int, height: int) -> Path:
+    return data / f"{family}-s{seed}-{width}x{height}-f{frames}"
+
+
+def synthesize(d: Path, family: str, seed: int, frames: int, width: int, height: int) -> Path:
+    if (d / "sequence.json").exists():
+        return d
+    from roadtrace.datasets.synthetic import Synthesizer
+    from roadtrace.datasets.synthetic.world import family_config
+
+    tmp = d.with_name(d.name + ".part")
+    syn = Synthesizer(frames=frames, seed=seed, width=width, height=height, config=family_config(family))
+    syn.write(tmp, name=f"{family}-{seed}")
+    tmp.rename(d)
+    return d
+
+
+def table(title: str, cols: list[str], rows: list[str], cell) -> str:
+    w = max(12, max(len(c) for c in cols) + 1)
+    out = [title, f"{'configuration':<21}" + "".join(f"{c:>{w}}" for c in cols)]
+    for r in rows:
+        out.append(f"{r:<21}" + "".join(f"{cell(r, c):>{w}}" for c in cols))
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.generalization", description=__doc__.split("\n")[0])
+    p.add_argument("--out", default="/tmp/roadtrace-generalization")
+    p.add_argument("--data", default=None, help="sequence cache (default OUT/data)")
+    p.add_argument("--frames", type=int, default=4, help="frames per sequence (default 4)")
+    p.add_argument("--width", type=int, default=612)
+    p.add_argument("--height", type=int, default=200)
+    p.add_argument("--tune-seeds", default="1")
+    p.add_argument("--report-seeds", default="2")
+    p.add_argument("--families", default=",".join(DEFAULT_FAMILIES))
+    p.add_argument("--candidates", default=",".join(CANDIDATES),
+                   help=f"comma-separated names of CANDIDATES ({', '.join(CANDIDATES)})")
+    p.add_argument("--all-candidates", action="store_true", help="a per-family table for every candidate")
+    p.add_argument("--threads", type=int, default=2)
+    a = p.parse_args(argv)
+    import torch
+
+    from roadtrace.labeler.ablation import ROWS, run_ablation
+    from roadtrace.labeler.camera.label import CameraLabeler
+    from roadtrace.labeler.layouts import open_sequence
+
+    torch.set_num_threads(a.threads)
+    out = Path(a.out)
+    data = Path(a.data) if a.data else out / "data"
+    data.mkdir(parents=True, exist_ok=True)
+    fams = [f for f in a.families.split(",") if f]
+    cands = [c for c in a.candidates.split(",") if c]
+    bad = [c for c in cands if c not in CANDIDATES]
+    if bad:
+        print(f"--candidates: unknown {bad[0]!r} (known: {', '.join(CANDIDATES)})", file=sys.stderr)
+        return 2
+    tune = [int(s) for s in a.tune_seeds.split(",") if s]
+    report = [int(s) for s in a.report_seeds.split(",") if s]
+    if set(tune) & set(report):
+        print("--tune-seeds and --report-seeds must not overlap", file=sys.stderr)
+        return 2
+    t0 = time.time()
+    counts: dict = {}  # cand -> family -> "tune"/"report" -> row -> [tp, fp, fn]
+    backbone = None
+    for fam in fams:
+        for split, seeds in (("tune", tune), ("report", report)):
+            for seed in seeds:
+                d = synthesize(sequence_dir(data, fam, seed, a.frames, a.width, a.height), fam, seed,
+                               a.frames, a.width, a.height)
+                seq = open_sequence(d)
+                for cand in cands:
+                    cfg = seq.config.replace(**CANDIDATES[cand])
+                    if backbone is None:
+                        backbone = CameraLabeler(None, cfg).backbone
+                    res = run_ablation(seq, cfg, backbone=backbone, progress=False)
+                    add(counts.setdefault(cand, {}).setdefault(fam, {}).setdefault(split, {}), res["rows"])
+                print(f"[{time.time() - t0:6.0f} s] {fam} seed {seed} ({split}) done", file=sys.stderr, flush=True)
+    rows = [r[0] for r in ROWS]
+    lines = [f"generalization: families {', '.join(fams)}; tune seeds {tune}, report seeds {report}; "
+             f"{a.frames} frames each at {a.width}x{a.height}; IoU x 100 of TP/FP/FN summed per family"]
+    for cand in (cands if a.all_candidates else cands[:1]):
+        c = counts[cand]
+        lines.append("")
+        lines.append(table(f"Per family, report seeds, candidate {cand!r}", fams + ["all"], rows,
+                           lambda r, f: f"{100 * iou(_sum(c, fams if f == 'all' else [f], 'report', r)):.1f}"))
+    picks, held = leave_one_family_out(counts, fams, cands, rows)
+    total = {r: [sum(held[f][r][i] for f in fams) for i in range(3)] for r in rows}
+    lines.append("")
+    lines.append(table("Leave one family out: the candidate best on the other families' tuning seeds, "
+                       "reported on the held-out family's report seeds", fams + ["all"], ["picked"] + rows,
+                       lambda r, f: ((picks[f] if f != "all" else "")[:11] if r == "picked" else
+                                     f"{100 * iou(total[r] if f == 'all' else held[f][r]):.1f}")))
+    lines.append("")
+    lines.append("Camera pairings on the held-out families (camera row minus its lidar row, IoU points):")
+    for cam, lid in PAIRINGS:
+        d = [100 * (iou(held[f][cam]) - iou(held[f][lid])) for f in fams]
+        lines.append(f"  {cam:>10} - {lid:<8}" + "".join(f"{x:+7.1f}" for x in d)
+                     + f"   all {100 * (iou(total[cam]) - iou(total[lid])):+.1f}   "
+                     + ("camera adds everywhere" if min(d) > 0 else f"loses on {sum(x <= 0 for x in d)} families"))
+    text = "\n".join(lines)
+    print(text)
+    out.mkdir(parents=True, exist_ok=True)
+    from roadtrace.core import atomic
+
+    atomic.write_json(out / "generalization.json", {
+        "families": fams, "tune_seeds": tune, "report_seeds": report, "frames": a.frames,
+        "size": [a.width, a.height], "candidates": {c: CANDIDATES[c] for c in cands},
+        "counts": counts, "leave_one_out_picks": picks, "seconds": time.time() - t0})
+    atomic.write_text(out / "generalization.txt", text + "\n")
+    return 0
+
+
+def leave_one_family_out(counts: dict, fams: list[str], cands: list[str], rows: list[str],
+                         criterion: str = "C+H+G+CRF") -> tuple[dict, dict]:
+    """For each family F: the candidate with the best ``criterion`` IoU (TP/FP/FN summed over
+    the other families' tuning seeds; ties: the earlier candidate) and its report-seed counts
+    on F.  Returns ({F: candidate}, {F: {row: [tp, fp, fn]}})."""
+    picks, held = {}, {}
+    for fam in fams:
+        others = [f for f in fams if f != fam]
+        score = {cand: iou(_sum(counts[cand], others, "tune", criterion)) for cand in cands}
+        best = max(cands, key=lambda k: (score[k], -cands.index(k)))
+        picks[fam] = best
+        held[fam] = {r: counts[best][fam]["report"][r] for r in rows}
+    return picks, held
+
+
+def _sum(c: dict, fams: list[str], split: str, row: str) -> list[int]:
+    acc = [0, 0, 0]
+    for f in fams:
+        v = c[f][split][row]
+        for i in range(3):
+            acc[i] += v[i]
+    return acc
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

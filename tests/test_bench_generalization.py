@@ -1,0 +1,33 @@
+"""The generalization protocol's bookkeeping (bench.generalization): a family never chooses
+its own candidate, and IoU is of summed counts."""
+from __future__ import annotations
+
+import math
+
+from bench.generalization import iou, leave_one_family_out
+
+
+def _c(tune, report):
+    return {"tune": {"C+H+G+CRF": tune, "C": tune}, "report": {"C+H+G+CRF": report, "C": report}}
+
+
+def test_leave_one_family_out_picks_on_the_other_families_only():
+    # candidate "a" is best on family x's tuning seeds only, "b" on y and z
+    counts = {
+        "a": {"x": _c([100, 0, 0], [50, 50, 0]), "y": _c([50, 50, 0], [1, 0, 0]), "z": _c([50, 50, 0], [1, 0, 0])},
+        "b": {"x": _c([10, 90, 0], [90, 10, 0]), "y": _c([90, 10, 0], [2, 0, 0]), "z": _c([90, 10, 0], [3, 0, 0])},
+    }
+    picks, held = leave_one_family_out(counts, ["x", "y", "z"], ["a", "b"], ["C+H+G+CRF", "C"])
+    # x held out: y + z tuning give a 100/200, b 180/200 -> b, although a wins on x itself;
+    # y held out: x + z give a 150/200, b 100/200 -> a (likewise z)
+    assert picks == {"x": "b", "y": "a", "z": "a"}
+    assert held["x"]["C"] == [90, 10, 0]  # b's report counts on x, not its tuning counts
+    assert held["y"]["C+H+G+CRF"] == [1, 0, 0]
+    # a tie goes to the earlier candidate (the baseline)
+    tie = {k: {f: _c([1, 1, 0], [1, 0, 0]) for f in "xy"} for k in "ab"}
+    assert leave_one_family_out(tie, ["x", "y"], ["b", "a"], ["C"])[0] == {"x": "b", "y": "b"}
+
+
+def test_iou_of_summed_counts():
+    assert iou([3, 1, 1]) == 0.6
+    assert math.isnan(iou([0, 0, 0]))
