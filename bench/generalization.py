@@ -30,15 +30,28 @@ from pathlib import Path
 DEFAULT_FAMILIES = ("countryside", "suburb", "flat-shoulder", "low-shoulder", "flush-yards",
                     "divided", "parked", "curves-crests", "bare-road")
 # LabelerConfig overrides per candidate (the first is the baseline: the current defaults).
+# The defaults since this protocol's first run: height_downward_tolerance 0.15 (it was None);
+# "before" is what they were.  Every other name reproduces the configuration of that name in
+# the tables of docs/camera-tuning.md.
+BEFORE = {"height_downward_tolerance": None}
 CANDIDATES = {
     "default": {},
-    "paper-rule": {"camera_reference_rule": "paper"},
-    "filter": {"camera_positive_filter": "appearance"},
-    "filter-both": {"camera_positive_filter": "both"},
-    "side2": {"camera_side_negatives": 2.0},
-    "filter+side2": {"camera_positive_filter": "appearance", "camera_side_negatives": 2.0},
-    "down0.15": {"height_downward_tolerance": 0.15},
-    "filter+down0.15": {"camera_positive_filter": "appearance", "height_downward_tolerance": 0.15},
+    "before": dict(BEFORE),
+    "paper-rule": dict(BEFORE, camera_reference_rule="paper"),
+    "filter": dict(BEFORE, camera_positive_filter="appearance"),
+    "filter-both": dict(BEFORE, camera_positive_filter="both"),
+    "side2": dict(BEFORE, camera_side_negatives=2.0),
+    "filter+side2": dict(BEFORE, camera_positive_filter="appearance", camera_side_negatives=2.0),
+    "down0.15": dict(BEFORE, height_downward_tolerance=0.15),
+    "filter+down0.15": dict(BEFORE, camera_positive_filter="appearance", height_downward_tolerance=0.15),
+    "filter+side2+down0.15": dict(BEFORE, camera_positive_filter="appearance", camera_side_negatives=2.0,
+                                  height_downward_tolerance=0.15),
+    "both+side2+down0.15": dict(BEFORE, camera_positive_filter="both", camera_side_negatives=2.0,
+                                height_downward_tolerance=0.15),
+    "alone2": {"camera_side_negatives_alone": 2.0},
+    "alone3": {"camera_side_negatives_alone": 3.0},
+    "filter-m05": {"camera_positive_filter": "appearance", "camera_filter_margin": -0.5},
+    "down0.3": {"height_downward_tolerance": 0.3},
 }
 PAIRINGS = (("C+H", "H"), ("C+G", "G"), ("C+H+G", "H+G"), ("C+H+G+CRF", "H+G+CRF"))
 

@@ -45,7 +45,9 @@ class LabelerConfig:
     max_radial_dist: float = 5.0  # m
     # Extension (None = the method): points more than this far below their ring's centre
     # also lose height label (ditches, fields and shoulders lower than the road), in m.
-    height_downward_tolerance: float | None = None
+    # On by default: it never lowered H+G+CRF or C+H+G+CRF on any scene family
+    # (docs/camera-tuning.md "Scene families").
+    height_downward_tolerance: float | None = 0.15
     # --- 8. gradient label -------------------------------------------------------------------
     gradient_label_std: float = 0.02  # sigma_G, m
     gradient_threshold: bool = True  # False: eps forced to 0 (ablation "no thresholding")
@@ -84,9 +86,14 @@ class LabelerConfig:
     # (score > camera_filter_margin); "both": also drop lidar negatives that look like the
     # trajectory.  camera_side_negatives k > 0: patches more than k trajectory widths beside
     # the trajectory (in its rows) are negatives too.
+    # Measured with bench.generalization (docs/camera-tuning.md "Scene families"); off by
+    # default because each lost somewhere: the filter on a 408x136 suburb sequence (camera
+    # 81.2 -> 74.4), side negatives with a lidar teacher on countryside and curves, side
+    # negatives for the camera alone (the C row, k = camera_side_negatives_alone) on parked.
     camera_positive_filter: str = "none"
     camera_filter_margin: float = 0.0
     camera_side_negatives: float = 0.0
+    camera_side_negatives_alone: float = 0.0  # k for the camera taught by no lidar cue (C row)
     # --- 12. fusion --------------------------------------------------------------------------
     fusion_mode: str = "mean"  # "mean" (paper) | "confidence" (lidar weighs |2 l - 1|)
     # --- 13. dense CRF -----------------------------------------------------------------------
@@ -138,7 +145,7 @@ _UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold",
 _NON_NEGATIVE = {
     "height_filter_threshold", "distance_filter_threshold", "occlusion_filter_pixel_threshold",
     "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",
-    "crop_start", "camera_ridge", "camera_side_negatives",
+    "crop_start", "camera_ridge", "camera_side_negatives", "camera_side_negatives_alone",
 }
 _CHOICES = {
     "occlusion_policy": ("stop", "discard"),

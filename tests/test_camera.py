@@ -725,7 +725,7 @@ def test_appearance_filter_keeps_the_lidar_from_teaching_its_mistakes():
     lidar[:10] = np.nan
     shoulder = np.zeros((20, 30), bool)
     shoulder[5:, 0:10] = True
-    base = LabelerConfig(min_refrence_feats=10)
+    base = LabelerConfig(min_refrence_feats=10, camera_positive_filter="none")
     plain = CameraLabeler(backbone=object(), config=base, min_feats_rule="count")
     assert plain.label_from_features(f, traj, lidar=lidar).patch_label[shoulder].mean() > 0.4
     cam = CameraLabeler(backbone=object(), config=base.replace(camera_positive_filter="appearance"),

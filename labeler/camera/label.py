@@ -273,8 +273,10 @@ class CameraLabeler:
         lp = None if lidar is None or c.camera_negatives == "top" else lidar_patch_label(lidar, grid)
         pos, neg = training_patches(traj, lp, c.camera_positive_threshold, c.camera_negative_threshold,
                                     c.camera_negative_top_rows, c.camera_negatives)
-        if c.camera_side_negatives > 0:
-            neg = (neg | side_negatives(traj, c.camera_side_negatives)) & ~pos
+        k = c.camera_side_negatives if lp is not None else max(c.camera_side_negatives,
+                                                                c.camera_side_negatives_alone)
+        if k > 0:
+            neg = (neg | side_negatives(traj, k)) & ~pos
         if features is not None and lp is not None and c.camera_positive_filter != "none":
             pos, neg = appearance_filter(features, traj, pos, neg, c.camera_ridge,
                                          c.camera_filter_margin, c.camera_positive_filter,
