@@ -30,10 +30,10 @@ from pathlib import Path
 DEFAULT_FAMILIES = ("countryside", "suburb", "flat-shoulder", "low-shoulder", "flush-yards",
                     "divided", "parked", "curves-crests", "bare-road")
 # LabelerConfig overrides per candidate (the first is the baseline: the current defaults).
-# The defaults since this protocol's first run: height_downward_tolerance 0.15 (it was None);
-# "before" is what they were.  Every other name reproduces the configuration of that name in
-# the tables of docs/camera-tuning.md.
-BEFORE = {"height_downward_tolerance": None}
+# The defaults since this protocol's first run: height_downward_tolerance 0.15 (it was None)
+# and camera_side_negatives_alone 3 (it was 0); "before" is what they were.  Every other name
+# reproduces the configuration of that name in the tables of docs/camera-tuning.md.
+BEFORE = {"height_downward_tolerance": None, "camera_side_negatives_alone": 0.0}
 CANDIDATES = {
     "default": {},
     "before": dict(BEFORE),
@@ -48,9 +48,11 @@ CANDIDATES = {
                                   height_downward_tolerance=0.15),
     "both+side2+down0.15": dict(BEFORE, camera_positive_filter="both", camera_side_negatives=2.0,
                                 height_downward_tolerance=0.15),
+    "alone0": {"camera_side_negatives_alone": 0.0},
     "alone2": {"camera_side_negatives_alone": 2.0},
-    "alone3": {"camera_side_negatives_alone": 3.0},
     "filter-m05": {"camera_positive_filter": "appearance", "camera_filter_margin": -0.5},
+    "filter-m05+side2": {"camera_positive_filter": "appearance", "camera_filter_margin": -0.5,
+                         "camera_side_negatives": 2.0},
     "down0.3": {"height_downward_tolerance": 0.3},
 }
 PAIRINGS = (("C+H", "H"), ("C+G", "G"), ("C+H+G", "H+G"), ("C+H+G+CRF", "H+G+CRF"))

@@ -86,14 +86,15 @@ class LabelerConfig:
     # (score > camera_filter_margin); "both": also drop lidar negatives that look like the
     # trajectory.  camera_side_negatives k > 0: patches more than k trajectory widths beside
     # the trajectory (in its rows) are negatives too.
-    # Measured with bench.generalization (docs/camera-tuning.md "Scene families"); off by
+    # Measured with bench.generalization (docs/camera-tuning.md "Scene families"). Off by
     # default because each lost somewhere: the filter on a 408x136 suburb sequence (camera
-    # 81.2 -> 74.4), side negatives with a lidar teacher on countryside and curves, side
-    # negatives for the camera alone (the C row, k = camera_side_negatives_alone) on parked.
+    # 81.2 -> 74.4), side negatives with a lidar teacher on countryside and curves.  Side
+    # negatives for the camera alone (no lidar teacher: the C row, `--components camera`),
+    # k = 3: C 57.8 -> 73.6 on the held-out report seeds, better on every family there.
     camera_positive_filter: str = "none"
     camera_filter_margin: float = 0.0
     camera_side_negatives: float = 0.0
-    camera_side_negatives_alone: float = 0.0  # k for the camera taught by no lidar cue (C row)
+    camera_side_negatives_alone: float = 3.0  # k for the camera taught by no lidar cue
     # --- 12. fusion --------------------------------------------------------------------------
     fusion_mode: str = "mean"  # "mean" (paper) | "confidence" (lidar weighs |2 l - 1|)
     # --- 13. dense CRF -----------------------------------------------------------------------
