@@ -48,11 +48,23 @@ class LabelerConfig:
     # --- 7. height label ---------------------------------------------------------------------
     height_label_std: float = 0.1  # sigma_H, m
     max_radial_dist: float = 5.0  # m
+    # Extension (None = the method): points more than this far below their ring's centre
+    # also lose height label (ditches, fields and shoulders lower than the road), in m.
+    # On by default: it never lowered H+G+CRF or C+H+G+CRF on any scene family
+    # (docs/camera-tuning.md "Scene families").
+    height_downward_tolerance: float | None = 0.15
     # --- 8. gradient label -------------------------------------------------------------------
     gradient_label_std: float = 0.02  # sigma_G, m
     gradient_threshold: bool = True  # False: eps forced to 0 (ablation "no thresholding")
     # --- 11. camera label --------------------------------------------------------------------
     min_refrence_feats: int = 200  # (sic, the authors' spelling) trajectory patches needed
+    # The 200-rule as a fallback (labeler.camera.prototype.reference_need): "relative" refits
+    # on a frame with the scaled 200, or camera_reference_fraction of the remembered
+    # reference's patches, or (nothing remembered) camera_min_patches; "paper": the scaled
+    # 200 or memory or no label (the old switch that could silence the camera).
+    camera_reference_rule: str = "relative"
+    camera_min_patches: int = 16
+    camera_reference_fraction: float = 0.5
     camera_label_std: float = 0.6  # sigma_C
     features: str = "efficientnet-lite0"  # backbone registry name
     features_checkpoint: str | None = None  # local weights file (dinov2: required)
@@ -94,6 +106,20 @@ class LabelerConfig:
     segment_min_width: float = 2.5  # m, planar length of the run
     segment_max_width: float = 12.0  # m, longer runs are open ground, not a carriageway
     segment_min_rings: int = 3  # consecutive kept rings with overlapping runs
+    # Against copying the lidar's mistakes (labeler.camera.discriminant; off = as before):
+    # "appearance": lidar positives only where a trajectory-vs-negatives model calls them road
+    # (score > camera_filter_margin); "both": also drop lidar negatives that look like the
+    # trajectory.  camera_side_negatives k > 0: patches more than k trajectory widths beside
+    # the trajectory (in its rows) are negatives too.
+    # Measured with bench.generalization (docs/camera-tuning.md "Scene families"). Off by
+    # default because each lost somewhere: the filter on a 408x136 suburb sequence (camera
+    # 81.2 -> 74.4), side negatives with a lidar teacher on countryside and curves.  Side
+    # negatives for the camera alone (no lidar teacher: the C row, `--components camera`),
+    # k = 3: C 57.8 -> 73.6 on the held-out report seeds, better on every family there.
+    camera_positive_filter: str = "none"
+    camera_filter_margin: float = 0.0
+    camera_side_negatives: float = 0.0
+    camera_side_negatives_alone: float = 3.0  # k for the camera taught by no lidar cue
     # --- 12. fusion --------------------------------------------------------------------------
     fusion_mode: str = "mean"  # "mean" (paper) | "confidence" (lidar weighs |2 l - 1|)
     # --- 13. dense CRF -----------------------------------------------------------------------
@@ -140,17 +166,20 @@ def plain_dict(config) -> dict[str, Any]:
 _POSITIVE = {
     "trajectory_length", "lidar_fov", "max_pcd2gnss_distance", "track_width",
     "max_center2wheel_distance", "height_label_std", "max_radial_dist",
-    "gradient_label_std", "camera_label_std", "crf_gaussian_sxy", "crf_bilateral_sxy",
-    "crf_bilateral_srgb", "features_batch_size", "accumulate_max_distance",
-    "accumulate_max_gap", "segment_min_width", "segment_max_width", "segment_height_tolerance",
+    "gradient_label_std", "camera_label_std", "crf_gaussian_sxy", "camera_min_patches",
+    "camera_reference_fraction", "crf_bilateral_sxy", "crf_bilateral_srgb", "features_batch_size",
+    "accumulate_max_distance", "accumulate_max_gap", "segment_min_width", "segment_max_width",
+    "segment_height_tolerance",
 }
-_UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold"}
+_UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold",
+                  "camera_reference_fraction"}
 _NON_NEGATIVE = {
     "height_filter_threshold", "distance_filter_threshold", "occlusion_filter_pixel_threshold",
     "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",
     "crop_start", "camera_ridge", "min_trajectory_length", "accumulate_frames",
     "accumulate_occlusion_margin", "accumulate_occlusion_pixels",
     "segment_min_barrier", "segment_max_barrier_width", "segment_min_rings",
+    "camera_side_negatives", "camera_side_negatives_alone",
 }
 # The choices of the string settings, listed once: the modules that act on them import them.
 OCCLUSION_POLICIES = ("stop", "discard")  # trajectory
@@ -161,6 +190,8 @@ NEGATIVE_SOURCES = ("lidar+top", "lidar", "top")  # camera.discriminant
 FEATURE_NORMALIZATIONS = ("tf", "imagenet")  # camera.efficientnet
 FUSION_MODES = ("mean", "confidence")  # fusion
 ACCUMULATE_FUSIONS = ("unknown", "confidence")  # accumulate
+CAMERA_REFERENCE_RULES = ("relative", "paper")  # camera.label: the 200-patch rule
+CAMERA_POSITIVE_FILTERS = ("none", "appearance", "both")  # camera.discriminant
 STAGE_NAMES = ("stem", "stage1", "stage2", "stage3", "stage4", "stage5", "stage6", "stage7",
                "head")  # camera.efficientnet: the stages features_layers may name
 _CHOICES = {
@@ -171,6 +202,8 @@ _CHOICES = {
     "features_normalization": FEATURE_NORMALIZATIONS,
     "fusion_mode": FUSION_MODES,
     "accumulate_fusion": ACCUMULATE_FUSIONS,
+    "camera_reference_rule": CAMERA_REFERENCE_RULES,
+    "camera_positive_filter": CAMERA_POSITIVE_FILTERS,
 }
 FEATURE_STRIDES = (2, 4, 8, 16, 32)
 
@@ -190,6 +223,8 @@ def _validate(cfg: LabelerConfig) -> None:
             raise ConfigError(f"{f.name}: must be in [0, 1], got {v}")
     _validate_camera(cfg)
     check_device(cfg.features_device, "features_device")
+    if cfg.height_downward_tolerance is not None and cfg.height_downward_tolerance < 0:
+        raise ConfigError(f"height_downward_tolerance: must be >= 0 or null, got {cfg.height_downward_tolerance}")
     if cfg.occlusion_range_margin is not None and cfg.occlusion_range_margin < 0:
         raise ConfigError(f"occlusion_range_margin: must be >= 0 or null, got {cfg.occlusion_range_margin}")
     if cfg.min_trajectory_length > cfg.trajectory_length:

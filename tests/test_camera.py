@@ -305,8 +305,10 @@ def test_dinov2_from_config_through_the_camera_labeler(tmp_path):
     mask = np.zeros((400, 1224), bool)
     mask[200:, 300:900] = True  # ~14 x 43 = 600 patches >= 200
     res = cam.label(img, mask)
-    assert res.source == "current" and res.min_feats == 200
+    assert res.source == "current" and res.min_feats == 16  # first frame: nothing remembered
     assert res.label.shape == (400, 1224) and np.isfinite(res.label).all()
+    # then the paper's 200 on its own grid (half of the 602 remembered patches is more)
+    assert cam.label(img, mask).min_feats == 200
 
 
 def test_dinov2_checkpoint_errors_name_the_path(tmp_path):
@@ -621,3 +623,115 @@ def test_backbone_follows_the_camera_config():
     assert backbone_options(LabelerConfig(features="dinov2")) == {}
     with pytest.raises(BackboneError, match="features_normalization"):
         create_backbone("efficientnet-lite0", device="cpu", normalization="caffe")
+
+
+# --------------------------------------------------------------------------- the camera never goes silent
+def _wide_scene(seed=0):
+    """A stride-8-like grid (50 x 153, a 1224 x 400 image) with a narrow road: columns 70-83."""
+    f, _ = _snow_scene(seed, h=50, w=153)
+    f = f.copy()
+    rng = np.random.default_rng(seed + 7)
+    white, side = np.eye(6)[0], np.eye(6)[1]
+    f[:] = white - 0.15 * side + 0.03 * rng.normal(size=f.shape)
+    f[:, 70:84] = white + 0.15 * side + 0.03 * rng.normal(size=(50, 14, 6))
+    f[:8] = np.eye(6)[2] + 0.03 * rng.normal(size=(8, 153, 6))
+    road = np.zeros((50, 153), bool)
+    road[8:, 70:84] = True
+    return f.astype(np.float32), road
+
+
+def test_reference_need_is_a_fallback_not_a_switch():
+    from roadtrace.labeler.camera.prototype import reference_need
+
+    need = min_feats_for_grid(200, (50, 153))  # 629 on the stride-8 grid of a 1224x400 image
+    assert need == 629
+    assert reference_need(need, 0) == 16  # nothing remembered: a few patches are enough
+    assert reference_need(need, 500) == 250  # half of what the remembered reference had
+    assert reference_need(need, 5000) == 629  # never more than the paper's scaled 200
+    assert reference_need(need, 10) == 16  # never below the floor
+    assert reference_need(need, 0, rule="paper") == 629
+    assert reference_need(8, 0) == 8  # a tiny grid: the scaled 200 itself is the cap
+    with pytest.raises(CameraLabelError, match="camera_reference_rule"):
+        reference_need(need, 0, rule="always")
+    with pytest.raises(CameraLabelError, match="camera_min_patches"):
+        reference_need(need, 0, min_patches=0)
+
+
+@pytest.mark.parametrize("scoring", ["discriminant", "prototype"])
+def test_camera_labels_the_first_frame_of_a_narrow_trajectory(scoring):
+    """The C row (no lidar): a 1224x400 image on the stride-8 grid, a trajectory of 14 x 30 =
+    420 patches (the scaled 200-rule asks for 629).  The old switch gave no label at all."""
+    f, road = _wide_scene()
+    H, W = 400, 1224
+    traj = np.zeros((H, W), bool)
+    traj[160:400, 70 * 8:84 * 8] = True  # patch rows 20-49, columns 70-83
+    cfg = LabelerConfig(camera_negatives="top", camera_scoring=scoring)
+    cam = CameraLabeler(backbone=object(), config=cfg)
+    first = cam.label_from_features(f, traj, (H, W))
+    assert first.n_trajectory_patches == 420 and first.min_feats == 16
+    assert first.source == "current" and np.isfinite(first.label).all()
+    if scoring == "discriminant":  # taught by the trajectory and the top rows only: road vs sky
+        assert first.patch_label[road].mean() > 0.8 and first.patch_label[:8].mean() < 0.2
+    # the next frame's trajectory is cut short by a car ahead: 14 x 5 patches, under half of
+    # 420: the remembered reference, not a fit on 70 patches
+    short = np.zeros((H, W), bool)
+    short[360:400, 70 * 8:84 * 8] = True
+    second = cam.label_from_features(_wide_scene(1)[0], short, (H, W))
+    assert second.source == "memory" and second.min_feats == 210 and second.known
+    # a frame with at least half as many refits
+    third = cam.label_from_features(_wide_scene(2)[0], traj, (H, W))
+    assert third.source == "current"
+    # the old switch stays one setting away and is silent here
+    old = CameraLabeler(backbone=object(), config=cfg.replace(camera_reference_rule="paper"))
+    assert old.label_from_features(f, traj, (H, W)).source == "none"
+
+
+def test_camera_labels_a_small_image_with_a_short_trajectory():
+    """397 x 120 (a 15 x 50 grid at stride 8): 24 trajectory patches, the top two rows negative."""
+    f, road = _wide_scene()
+    f = np.ascontiguousarray(f[::3][:15, 50:100])
+    H, W = 120, 400
+    traj = np.zeros((H, W), bool)
+    traj[72:120, 20 * 8:26 * 8] = True  # rows 9-14, columns 20-25 (road: columns 20-33)
+    cam = CameraLabeler(backbone=object(), config=LabelerConfig(camera_negatives="top"))
+    res = cam.label_from_features(f, traj, (H, W))
+    assert res.source == "current" and res.n_trajectory_patches == 36
+    assert res.patch_label[3:, 20:34].mean() > 0.8 and res.patch_label[:2].mean() < 0.2
+
+
+def test_side_negatives_lie_k_trajectory_widths_beside_it():
+    from roadtrace.labeler.camera.discriminant import side_negatives
+
+    traj = np.zeros((4, 20), bool)
+    traj[2, 8:10] = True  # width 2: negatives left of 8 - 4 = 4 and right of 9 + 4 = 13
+    traj[3, 7:11] = True  # width 4: left of 7 - 8 < 0 (none) and right of 10 + 8 = 18
+    neg = side_negatives(traj, 2.0)
+    np.testing.assert_array_equal(np.nonzero(neg[2])[0], [0, 1, 2, 3, 14, 15, 16, 17, 18, 19])
+    np.testing.assert_array_equal(np.nonzero(neg[3])[0], [19])
+    assert not neg[:2].any()  # rows the trajectory does not cross
+    assert not side_negatives(traj, 0.0).any()
+
+
+def test_appearance_filter_keeps_the_lidar_from_teaching_its_mistakes():
+    """The lidar calls a snow shoulder (left of the road) road with confidence, as on a flat
+    shoulder; the filter keeps only lidar positives that look like the trajectory."""
+    f, road = _snow_scene()
+    H, W = 40, 60
+    traj = np.zeros((H, W), bool)
+    traj[30:, 24:36] = True
+    lidar = np.zeros((H, W), np.float32)
+    lidar[:, 20:40] = 1.0
+    lidar[10:, 0:20] = 1.0  # the mistake: the whole left bank (patch columns 0-9) called road
+    lidar[:10] = np.nan
+    shoulder = np.zeros((20, 30), bool)
+    shoulder[5:, 0:10] = True
+    base = LabelerConfig(min_refrence_feats=10, camera_positive_filter="none")
+    plain = CameraLabeler(backbone=object(), config=base, min_feats_rule="count")
+    assert plain.label_from_features(f, traj, lidar=lidar).patch_label[shoulder].mean() > 0.4
+    cam = CameraLabeler(backbone=object(), config=base.replace(camera_positive_filter="appearance"),
+                        min_feats_rule="count")
+    res = cam.label_from_features(f, traj, lidar=lidar)
+    assert res.patch_label[shoulder].mean() < 0.2
+    assert res.patch_label[5:, 10:20].mean() > 0.8  # the rest of the road stays road
+    with pytest.raises(Exception, match="camera_positive_filter"):
+        LabelerConfig(camera_positive_filter="sometimes")

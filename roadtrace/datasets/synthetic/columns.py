@@ -8,8 +8,8 @@ objects) reads them without importing world, which imports props: no import cycl
 from __future__ import annotations
 
 _SIDE = ("edge", "hb", "rb", "tb", "fb", "drv", "hc", "wsw", "order", "D", "wd", "zfar",
-         "etree", "htree", "q", "dirt", "swcol")
-_MID = ("zc", "cf", "m", "bare", "rd", "t1", "t2", "t3", "t4", "loose", "ridge", "grit")
+         "etree", "htree", "q", "dirt", "swcol", "flush", "mat", "ddep")
+_MID = ("zc", "cf", "m", "bare", "rd", "t1", "t2", "t3", "t4", "loose", "ridge", "grit", "mh", "mhb")
 _SIDE_LERP, _MID_LERP = 6, 1
 SI = {k: i for i, k in enumerate(_SIDE)}
 MI = {k: i for i, k in enumerate(_MID)}
