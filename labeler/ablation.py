@@ -41,6 +41,8 @@ class Row:
     components: tuple[str, ...]
     crf: bool = False
     gradient_threshold: bool = True
+    accumulate_frames: int = 0  # beyond the paper: the next k frames' lidar labels
+    second_segment: bool = False  # beyond the paper: road beyond a median barrier
 
     def __post_init__(self):
         object.__setattr__(self, "components", parse_components(self.components))
@@ -51,7 +53,11 @@ class Row:
         k = "+".join(self.components)
         if not self.gradient_threshold:
             k += "-no-threshold"
-        return k + ("+crf" if self.crf else "")
+        return k + ("+crf" if self.crf else "") + self._beyond("+accumulate{}", "+second-segment")
+
+    def _beyond(self, acc: str, seg: str) -> str:
+        return (acc.format(self.accumulate_frames) if self.accumulate_frames else "") + (
+            seg if self.second_segment else "")
 
     @property
     def label(self) -> str:
@@ -59,17 +65,27 @@ class Row:
         k = "+".join(_LETTER[c] for c in self.components)
         if not self.gradient_threshold:
             k += " without threshold"
-        return k + ("+CRF" if self.crf else "")
+        return k + ("+CRF" if self.crf else "") + self._beyond(" +acc{}", " +2nd seg")
 
     @property
     def autolabel_args(self) -> str:
         """The ``roadtrace autolabel`` flags that give this row's labels."""
         a = f"--components {format_components(self.components)}"
         a += "" if self.crf else " --no-crf"
-        return a + ("" if self.gradient_threshold else " (params: gradient_threshold: false)")
+        params = ([] if self.gradient_threshold else ["gradient_threshold: false"]) + (
+            [f"accumulate_frames: {self.accumulate_frames}"] if self.accumulate_frames else []) + (
+            ["second_segment: true"] if self.second_segment else [])
+        return a + (f" (params: {', '.join(params)})" if params else "")
 
     def config(self, cfg: LabelerConfig) -> LabelerConfig:
-        return cfg if self.gradient_threshold else cfg.replace(gradient_threshold=False)
+        changes = {}
+        if not self.gradient_threshold:
+            changes["gradient_threshold"] = False
+        if self.accumulate_frames:
+            changes["accumulate_frames"] = self.accumulate_frames
+        if self.second_segment:
+            changes["second_segment"] = True
+        return cfg.replace(**changes) if changes else cfg
 
 
 ROWS = (
@@ -83,6 +99,13 @@ ROWS = (
     Row(COMPONENTS),
     Row(("height", "gradient"), crf=True),
     Row(COMPONENTS, crf=True),
+)
+#: ``roadtrace ablation --beyond``: the options past the paper, each on, beside their base rows.
+BEYOND_ROWS = (
+    Row(("height", "gradient"), crf=True, accumulate_frames=5),
+    Row(COMPONENTS, crf=True, accumulate_frames=5),
+    Row(("height", "gradient"), crf=True, second_segment=True),
+    Row(COMPONENTS, crf=True, second_segment=True),
 )
 
 
@@ -113,9 +136,11 @@ def run_ablation(seq, cfg: LabelerConfig | None = None, backbone=None, rows=ROWS
     bar = _bar(len(seq), progress)
     t0 = time.perf_counter()
     for start in range(0, len(seq), batch):
-        frames = [seq[i] for i in range(start, min(start + batch, len(seq)))]
+        idx = range(start, min(start + batch, len(seq)))
+        frames = [seq[i] for i in idx]
         feats = backbone.features(np.stack([f.image for f in frames])) if backbone is not None else None
-        outs = [lab.label_batch(frames, features=feats if lab.camera is not None else None)
+        outs = [lab.label_batch(frames, futures=[lab.future_frames(seq, i) for i in idx] if lab.accumulating
+                                else None, features=feats if lab.camera is not None else None)
                 for lab in labelers]
         for k, frame in enumerate(frames):
             bar.update(1)
@@ -151,6 +176,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="directory for ablation.json and ablation.txt")
     p.add_argument("--params", help="params file (authors' parameter names)")
     p.add_argument("--features", help="camera backbone name")
+    p.add_argument("--beyond", action="store_true",
+                   help="also the rows past the paper: accumulated labels (k=5) and the second road segment")
     p.add_argument("--quiet", action="store_true")
 
 
@@ -167,7 +194,7 @@ def run(args) -> int:
         seq = open_sequence(args.src, args.seq, overrides)
         if not any(seq.frame_names):
             raise LayoutError(f"{args.src}: no frames")
-        result = run_ablation(seq, progress=not args.quiet)
+        result = run_ablation(seq, rows=ROWS + (BEYOND_ROWS if args.beyond else ()), progress=not args.quiet)
     except (ConfigError, LayoutError, FileNotFoundError) as e:
         print(f"roadtrace ablation: {e}", file=sys.stderr)
         return 2

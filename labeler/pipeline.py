@@ -186,7 +186,10 @@ class Autolabeler:
         self._accumulate_s = time.perf_counter() - t0
         return out
 
-    def _future(self, seq, i: int) -> list:
+    def future_frames(self, seq, i: int) -> list:
+        """The frames after ``i`` that accumulation reads (none when not accumulating)."""
+        if not self.accumulating:
+            return []
         return [self._load(seq, j) for j in range(i + 1, min(len(seq), i + 1 + self.config.accumulate_frames))]
 
     def _load(self, seq, i: int):
@@ -209,7 +212,7 @@ class Autolabeler:
         frame = self.frame_at(seq, i) if frame is None else frame
         if not self.accumulating:
             return self.label(frame)
-        return self.label(frame, future=self._future(seq, i))
+        return self.label(frame, future=self.future_frames(seq, i))
 
     # ---------------------------------------------------------------------------------
     def label(self, frame, future: _Seq | None = None) -> FrameLabels:

@@ -282,3 +282,33 @@ def test_the_camera_learns_from_the_extended_lidar_label(drive):
     assert len(spy.taught) == 1
     np.testing.assert_array_equal(spy.taught[0], out.lidar)  # the extended label, not the own
     assert (spy.taught[0][band] > 0.9).mean() > 0.9
+
+
+def test_ablation_beyond_rows_are_the_autolabel_with_the_option(small_countryside):
+    """The ablation's accumulation / second-segment rows are the Autolabeler run with that
+    option (frames read past each frame as the runner does), not a copy of the method."""
+    from roadtrace.core.metrics import Confusion, confusion
+    from roadtrace.labeler.ablation import BEYOND_ROWS, Row, run_ablation
+    from roadtrace.labeler.layouts import open_sequence
+    from roadtrace.labeler.pipeline import Autolabeler
+
+    seq = open_sequence(small_countryside)
+    rows = tuple(r for r in BEYOND_ROWS if "camera" not in r.components) + (
+        Row(("height", "gradient"), crf=True),)
+    assert [r.key for r in rows] == ["height+gradient+crf+accumulate5", "height+gradient+crf+second-segment",
+                                     "height+gradient+crf"]
+    assert rows[0].label == "H+G+CRF +acc5" and "accumulate_frames: 5" in rows[0].autolabel_args
+    got = run_ablation(seq, seq.config, rows=rows, progress=False)["rows"]
+    for row in rows:
+        lab = Autolabeler(row.config(seq.config), components=row.components, crf=row.crf)
+        want = Confusion(0, 0, 0)
+        for i in range(len(seq)):
+            frame = lab.frame_at(seq, i)
+            want = want + confusion(lab.label_at(seq, i, frame).mask, frame.gt_mask)
+        assert (got[row.key]["tp"], got[row.key]["fp"], got[row.key]["fn"]) == (want.tp, want.fp, want.fn), row.key
+    # and the option is really on in its row: later scans fill pixels this frame's lidar leaves unknown
+    acc = Autolabeler(rows[0].config(seq.config), components=rows[0].components, crf=True)
+    base = Autolabeler(seq.config, components=rows[0].components, crf=True)
+    known_acc = sum(int(np.isfinite(acc.label_at(seq, i).lidar).sum()) for i in range(len(seq) - 1))
+    known_base = sum(int(np.isfinite(base.label_at(seq, i).lidar).sum()) for i in range(len(seq) - 1))
+    assert known_acc > known_base
