@@ -194,7 +194,11 @@ class Backbone(abc.ABC):
         import torch.nn.functional as F
 
         B, H, W, _ = batch.shape
-        x = torch.from_numpy(np.ascontiguousarray(batch)).to(self.device)
+        # A fresh array, never a view: a view's size-1 batch axis can have stride 0, which
+        # makes torch run the resize and convolutions in another layout and the features
+        # differ in the last bits; the same frame must give the same features on every path
+        # (label_batch, warm_up), or resumed and parallel runs would not repeat a sequential one.
+        x = torch.from_numpy(np.array(batch, order="C", copy=True)).to(self.device)
         x = x.permute(0, 3, 1, 2).float().div_(255.0)
         hi, wi = self.input_size(H, W)
         if (hi, wi) != (H, W):
