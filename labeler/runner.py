@@ -145,10 +145,10 @@ def _chunks(todo: list[int], n_chunks: int) -> list[list[int]]:
 _WORKER: dict = {}
 
 
-def _make_labeler(spec: RunSpec, config: LabelerConfig):
+def _make_labeler(spec: RunSpec, config: LabelerConfig, backbone=None):
     from .pipeline import Autolabeler
 
-    return Autolabeler(config, components=spec.components, crf=spec.crf)
+    return Autolabeler(config, components=spec.components, crf=spec.crf, backbone=backbone)
 
 
 def _label_indices(labeler, seq, out: Path, indices: list[int], bar=None) -> list[dict]:
@@ -187,15 +187,12 @@ def _run_chunk(spec: RunSpec, out: str, indices: list[int], threads: int | None)
     return _label_indices(_WORKER["labeler"], seq, Path(out), indices)
 
 
-def autolabel_sequence(
-    spec: RunSpec,
-    out_dir: str | Path,
-    workers: int = 1,
-    overwrite: bool = False,
-    progress: bool = True,
-) -> dict:
-    """Label every frame of ``spec.source`` into ``out_dir``; returns a summary."""
-    out = Path(out_dir)
+def start_run(spec: RunSpec, out: Path, overwrite: bool = False):
+    """Open the sequence, check and write the manifest; returns (seq, manifest, todo indices).
+
+    The start of every run (local, ``--workers`` or the Ray fleet): a manifest with other
+    settings is refused, ``overwrite`` removes the frames already there.
+    """
     seq = open_sequence(spec.source, spec.seq, spec.overrides)
     config = seq.config
     key = spec.key(config)
@@ -210,6 +207,27 @@ def autolabel_sequence(
                     started=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
     atomic.write_json(out / "manifest.json", manifest)
     todo = [i for i, n in enumerate(seq.frame_names) if not frame_complete(out, n)]
+    return seq, manifest, todo
+
+
+def finish_run(out: Path, seq, manifest: dict) -> None:
+    """The end of every run, also an interrupted one: the frames complete, complete/partial."""
+    manifest["frames"] = [n for n in seq.frame_names if frame_complete(out, n)]
+    manifest["status"] = "complete" if len(manifest["frames"]) == len(seq) else "partial"
+    manifest["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    atomic.write_json(out / "manifest.json", manifest)
+
+
+def autolabel_sequence(
+    spec: RunSpec,
+    out_dir: str | Path,
+    workers: int = 1,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict:
+    """Label every frame of ``spec.source`` into ``out_dir``; returns a summary."""
+    out = Path(out_dir)
+    seq, manifest, todo = start_run(spec, out, overwrite)
     skipped = len(seq) - len(todo)
     stats: list[dict] = []
     bar = _progress(len(seq), skipped, progress)
@@ -230,10 +248,7 @@ def autolabel_sequence(
                     bar.update(len(part))
     finally:
         bar.close()
-        manifest["frames"] = [n for n in seq.frame_names if frame_complete(out, n)]
-        manifest["status"] = "complete" if len(manifest["frames"]) == len(seq) else "partial"
-        manifest["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-        atomic.write_json(out / "manifest.json", manifest)
+        finish_run(out, seq, manifest)
     secs = [s["seconds"] for s in stats]
     return {"frames": len(seq), "labelled": len(stats), "skipped": skipped,
             "seconds_per_frame": float(np.mean(secs)) if secs else 0.0,

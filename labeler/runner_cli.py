@@ -22,20 +22,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def overrides_from_args(args) -> dict:
+    """The params a user gave (--params, --features, --features-checkpoint), checked."""
+    from .config import from_mapping, read_params
+
+    overrides = read_params(args.params) if args.params else {}
+    if args.features:
+        overrides["features"] = args.features
+    if args.features_checkpoint:
+        overrides["features_checkpoint"] = str(Path(args.features_checkpoint).resolve())
+    from_mapping(overrides)
+    return overrides
+
+
 def run(args) -> int:
-    from .config import ConfigError, from_mapping, read_params
+    from .config import ConfigError
     from .layouts import LayoutError
     from .runner import RunnerError, RunSpec, autolabel_sequence, parse_components
 
     try:
         if args.workers < 1:
             raise RunnerError(f"--workers: must be >= 1, got {args.workers}")
-        overrides = read_params(args.params) if args.params else {}
-        if args.features:
-            overrides["features"] = args.features
-        if args.features_checkpoint:
-            overrides["features_checkpoint"] = str(Path(args.features_checkpoint).resolve())
-        from_mapping(overrides)
+        overrides = overrides_from_args(args)
         spec = RunSpec(source=str(Path(args.src).resolve()), seq=args.seq, overrides=overrides,
                        components=parse_components(args.components), crf=not args.no_crf)
         summary = autolabel_sequence(spec, args.out, workers=args.workers,
