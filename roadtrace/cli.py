@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("roadtrace.datasets.synthetic.cli", "write a synthetic winter sequence with ground truth"),
     "info": ("roadtrace.labeler.layouts.cli", "load a sequence (native, winter or KITTI) and report on it"),
     "autolabel": ("roadtrace.labeler.runner_cli", "autolabel a sequence: labels, soft labels, overlays"),
+    "fleet": ("roadtrace.labeler.fleet_cli", "autolabel many sequences on a Ray cluster (local by default)"),
     "evaluate": ("roadtrace.labeler.metrics_cli", "score predicted masks against ground truth"),
     "ablation": ("roadtrace.labeler.ablation", "the paper's Table 1 on a sequence"),
     "train": ("roadtrace.predictor.train_cli", "train a road segmenter on autolabels"),
