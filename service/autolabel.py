@@ -109,6 +109,8 @@ def _poses(msg, field: str) -> PoseStream:
 class AutolabelServicer(pb_grpc.AutolabelServicer):
     """``factory(config)`` builds the per-call pipeline (inject a fake in tests)."""
 
+    ray = None  # a service.autolabel_ray.RayBackend: large batches are labelled on Ray
+
     def __init__(self, config: ServiceConfig | None = None, labeler_config: LabelerConfig | None = None,
                  factory: Factory | None = None):
         self.config = config or ServiceConfig()
@@ -222,7 +224,10 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
                                   request.HasField)
             except InputError as e:
                 abort_input(context, e)
-            pipeline = self._pipeline(call.cfg, context)
+            if self.ray is not None and len(request.frames) >= self.config.ray_min_frames:
+                pipeline = self.ray.replay(self, call, request.frames)  # not in this thread
+            else:
+                pipeline = self._pipeline(call.cfg, context)
             out = pb.AutolabelBatchResponse()
             for i, msg in enumerate(request.frames):
                 check_deadline(context, f"frames[{i}]")

@@ -50,6 +50,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     al.add_argument("--components", nargs="+", default=list(ServiceConfig().components),
                     help="label components to fuse")
     al.add_argument("--no-crf", action="store_true", help="threshold the fused label at 0.5 instead of the CRF")
+    al.add_argument("--ray", dest="ray_address", metavar="ADDRESS",
+                    help="label large batches on Ray: local (start one here), auto or ray://HOST:10001")
+    al.add_argument("--ray-min-frames", type=int, default=ServiceConfig().ray_min_frames,
+                    help="AutolabelBatch calls with at least this many frames go to Ray")
+    al.add_argument("--ray-workers", type=int, default=ServiceConfig().ray_workers, help="label actors on Ray")
     _common(al, "autolabel")
 
 
@@ -65,7 +70,8 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
                   kserve=not args.no_kserve, kserve_model_name=args.kserve_model_name)
     else:
         kw.update(params=args.params, features=args.features, components=tuple(args.components),
-                  crf=not args.no_crf)
+                  crf=not args.no_crf, ray_address=args.ray_address, ray_min_frames=args.ray_min_frames,
+                  ray_workers=args.ray_workers)
     return ServiceConfig(**kw)
 
 

@@ -48,6 +48,9 @@ class ServiceConfig:
     features: str | None = None  # camera backbone (labeler registry name) overriding params
     components: tuple[str, ...] = AUTOLABEL_COMPONENTS
     crf: bool = True  # False: threshold the fused label instead of the CRF (as `autolabel --no-crf`)
+    ray_address: str | None = None  # label large batches on Ray: local | auto | ray://HOST:10001
+    ray_min_frames: int = 16  # AutolabelBatch calls with at least this many frames go to Ray
+    ray_workers: int = 2  # label actors the server keeps on Ray
 
     def __post_init__(self):
         for name in ("providers", "components"):
@@ -96,6 +99,8 @@ def _validate(cfg: ServiceConfig) -> None:
     _int(cfg, "max_batch_frames", 1)
     _int(cfg, "max_batch_images", 1)
     _int(cfg, "threads", 0, 1024)
+    _int(cfg, "ray_min_frames", 1)
+    _int(cfg, "ray_workers", 1, 4096)
     if isinstance(cfg.grace_s, bool) or not isinstance(cfg.grace_s, (int, float)) or not (
         math.isfinite(cfg.grace_s) and cfg.grace_s >= 0
     ):
@@ -103,7 +108,7 @@ def _validate(cfg: ServiceConfig) -> None:
     for name in ("reflection", "kserve", "crf"):
         if not isinstance(getattr(cfg, name), bool):
             raise ConfigError(f"{name}: expected true/false, got {getattr(cfg, name)!r}")
-    for name in ("tls_cert", "tls_key", "model", "params", "features"):
+    for name in ("tls_cert", "tls_key", "model", "params", "features", "ray_address"):
         _opt_str(cfg, name)
     if (cfg.tls_cert is None) != (cfg.tls_key is None):
         missing = "tls_key" if cfg.tls_key is None else "tls_cert"

@@ -208,6 +208,10 @@ def serve_autolabel(config: ServiceConfig, labeler_config=None, factory=None) ->
     servicer = autolabel.AutolabelServicer(config, labeler_config=labeler_config, factory=factory)
     if factory is None:
         autolabel.check_pipeline(servicer.base, config.components)
+    if config.ray_address:
+        from .autolabel_ray import RayBackend
+
+        servicer.ray = RayBackend(config.ray_address, config.components, config.crf, config.ray_workers)
 
     def reg(server, stopping):
         return autolabel.add_to_server(servicer, server), servicer
