@@ -5,7 +5,7 @@ collects them into one table: labeler ms per stage, the whole autolabel, CRF ful
 backbone forward per backbone, torch vs onnxruntime per arch, the service's overhead ratio.
 Times are comparable only within one run on one machine: read the ratios.
 
-    python -m bench [--quick] [--only lidar,autolabel,camera,predictor,service] [--json FILE]
+    python -m bench [--quick] [--only lidar,autolabel,camera,predictor,service,fleet] [--json FILE]
 """
 from __future__ import annotations
 
@@ -26,6 +26,7 @@ BENCHES = {
     "predictor": ("bench.bench_predictor", ["--iters", "3"], ["--iters", "1", "--archs", "lraspp_mobilenet_v3_large",
                                                              "deeplabv3_mobilenet_v3_large"]),
     "service": ("bench.bench_service", [], ["--latency-n", "60", "--throughput-s", "1", "--memory-n", "300"]),
+    "fleet": ("bench.bench_fleet", ["--frames", "12"], ["--frames", "4", "--repeat", "1", "--width", "612", "--height", "200"]),
 }
 
 
@@ -84,6 +85,15 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
         m = svc["server_rss_kib"]
         out.append((f"service RSS before / after {m['requests']} requests",
                     f"{m['before'] / 1024:.0f} / {m['after'] / 1024:.0f} MiB", f"{m['after'] / m['before']:.3f}"))
+    fl = results.get("fleet")
+    if fl:
+        for w, r in fl["ratios"].items():
+            out.append((f"fleet: ray / local runner, {w} worker(s)",
+                        f"{fl['runs'][f'ray, {w} worker(s)']['steady_fps']:.2f} frames/s",
+                        f"{r['steady']:.3f} (wall {r['wall']:.3f})"))
+        e = fl["estimate"]
+        out.append(("fleet: 100k frames/hour", f"{e['cpu_nodes']} CPU / {e['gpu_nodes']} GPU nodes",
+                    f"nodes of {e['node_cores']} cores; GPU backbone assumed {1000 * e['assumed_gpu_backbone_s']:.0f} ms"))
     return out
 
 
