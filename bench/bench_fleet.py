@@ -144,6 +144,11 @@ def main(argv=None) -> int:
         for w, r in ratios.items():
             print(f"  ray / local, {w} worker(s): steady {r['steady']:.3f} (overhead {100 * (1 / r['steady'] - 1):+.1f} %), "
                   f"wall {r['wall']:.3f}")
+        s2 = summaries[2]
+        dispatch = s2["worker_idle_between_chunks_s"] / max(1e-9, s2["worker_busy_s"])
+        print(f"  Ray's own time between chunks on a worker (2 workers, {s2['chunks']} chunks): "
+              f"{s2['worker_idle_between_chunks_s']:.3f} s against {s2['worker_busy_s']:.1f} s labelling "
+              f"= {100 * dispatch:.2f} %")
         print(f"  same bytes in all four runs: {'yes' if identical else 'NO'}")
         print(f"  warm-up {1000 * warm_each:.0f} ms per chunk, counted as {1000 * per_stage['warm_up']:.1f} ms per frame "
               f"at {MAX_AUTO_CHUNK}-frame chunks")
@@ -157,7 +162,7 @@ def main(argv=None) -> int:
         if args.json_file:
             Path(args.json_file).write_text(json.dumps(
                 {"bench": "fleet", "frames": n, "size": [args.width, args.height], "ray_start_s": ray_start,
-                 "repeat": args.repeat, "runs": table, "ratios": {str(k): v for k, v in ratios.items()}, "identical": identical,
+                 "repeat": args.repeat, "runs": table, "ratios": {str(k): v for k, v in ratios.items()}, "identical": identical, "dispatch_share": dispatch,
                  "seconds_per_frame": per_stage, "estimate": est}, indent=2))
         return 0 if identical else 1
     finally:

@@ -223,6 +223,7 @@ def label_chunk(make, spec: RunSpec, out: Path, indices: _Seq[int], progress=Non
     gap.  A frame that raises is reported failed (with the reason) and the chunk goes on after
     it with the memory it had, as a sequential run that skipped the frame would (a warm-up
     would walk back into the bad frame).  ``make(config)`` builds the labeler."""
+    t_start = time.time()
     seq = open_sequence(spec.source, spec.seq, spec.overrides)
     names = seq.frame_names
     todo = [i for i in indices if not frame_complete(out, names[i])]
@@ -240,7 +241,7 @@ def label_chunk(make, spec: RunSpec, out: Path, indices: _Seq[int], progress=Non
             timed.keep_memory_once = bool(remaining) and remaining[0] == bad + 1
     return {"job": job, "requested": len(indices), "already_complete": len(indices) - len(todo),
             "records": timed.records, "failed": failed, "warm_ups": timed.warm_ups,
-            "warm_up_seconds": timed.warm_up_s, "pid": os.getpid()}
+            "warm_up_seconds": timed.warm_up_s, "pid": os.getpid(), "t_start": t_start, "t_end": time.time()}
 
 
 def backbone_key(config) -> str:
@@ -616,6 +617,7 @@ def summarize(jobs, results, lost, seconds: float, workers: int, chunk_frames: i
     if records:
         per_stage["warm_up (per frame)"] = warm_s / len(records)
     skipped = sum(p["already_complete"] for p in per_seq.values())
+    busy, idle = dispatch_times(results)
     return {
         "sequences": len(jobs), "frames": sum(j.frames for j in jobs), "labelled": labelled,
         "skipped": {"already complete": skipped} if skipped else {},
@@ -624,4 +626,19 @@ def summarize(jobs, results, lost, seconds: float, workers: int, chunk_frames: i
         "workers": workers, "chunk_frames": chunk_frames,
         "chunks": len(results) + len(lost), "warm_ups": sum(r["warm_ups"] for r in results),
         "seconds_per_frame": per_stage, "per_sequence": per_seq,
+        "worker_busy_s": busy, "worker_idle_between_chunks_s": idle,
     }
+
+
+def dispatch_times(results) -> tuple[float, float]:
+    """(seconds the workers spent in chunks, seconds they waited between two chunks of theirs):
+    the second is Ray's own cost (scheduling, argument and result transfer)."""
+    by_pid: dict[int, list[dict]] = {}
+    for r in results:
+        by_pid.setdefault(r["pid"], []).append(r)
+    busy = idle = 0.0
+    for rs in by_pid.values():
+        rs.sort(key=lambda r: r["t_start"])
+        busy += sum(r["t_end"] - r["t_start"] for r in rs)
+        idle += sum(max(0.0, b["t_start"] - a["t_end"]) for a, b in zip(rs, rs[1:]))
+    return busy, idle

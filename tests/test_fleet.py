@@ -387,3 +387,17 @@ def test_serve_autolabel_ray_flags():
         ServiceConfig(ray_min_frames=0)
     with pytest.raises(ConfigError, match="ray_address"):
         ServiceConfig(ray_address="")
+
+
+def test_progress_line_and_dispatch_times():
+    from types import SimpleNamespace
+
+    from roadtrace.labeler.fleet import dispatch_times, progress_line
+
+    jobs = [SimpleNamespace(name="a", frames=5), SimpleNamespace(name="b", frames=5)]
+    line = progress_line(jobs, before=[2, 0], done=[1, 3], first=100.0, total=10, now=102.0)
+    assert line == "fleet: 6/10 frames (60 %), 2.00 frames/s, ETA 2 s | a 3/5, b 3/5"
+    assert "ETA ?" in progress_line(jobs, [0, 0], [0, 0], None, 10, now=1.0)
+    rs = [{"pid": 1, "t_start": 0.0, "t_end": 2.0}, {"pid": 2, "t_start": 0.0, "t_end": 1.0},
+          {"pid": 1, "t_start": 2.5, "t_end": 4.0}, {"pid": 2, "t_start": 1.0, "t_end": 3.0}]
+    assert dispatch_times(rs) == (6.5, 0.5)  # only the gap between worker 1's two chunks
