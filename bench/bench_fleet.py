@@ -4,7 +4,8 @@
 
 Two synthetic sequences (suburb, countryside), labelled four times in one run: the local
 runner (``autolabel_sequence``, workers 1 and 2) and ``run_fleet`` on a local Ray (2 CPUs,
-workers 1 and 2, the same chunks: four per worker and sequence), every worker on one torch
+workers 1 and 2, the local runner's chunks: one per sequence with 1 worker, four per worker
+and sequence with 2), every worker on one torch
 thread.  Two rates per run: *wall* (start-up included: process pool spawn / Ray start, torch
 import, backbone weights) and *steady* (frames after the first / the time from the first label
 file written to the last, per sequence for the local runner, whose pool restarts per sequence,
@@ -114,7 +115,8 @@ def main(argv=None) -> int:
                     autolabel_sequence(s, out / Path(s.source).name, workers=w, progress=False)
                 keep(f"local, {w} worker(s)", time.perf_counter() - t0, out)
                 out = tmp / f"ray{w}-{rep}"
-                chunk = math.ceil(args.frames / (4 * w))  # the local runner's chunks
+                # the local runner's chunks: none with 1 worker, 4 per worker and sequence with 2
+                chunk = args.frames if w == 1 else math.ceil(args.frames / (4 * w))
                 t0 = time.perf_counter()
                 summaries[w] = run_fleet(specs, out, options=FleetOptions(workers=w, chunk_frames=chunk, progress=False))
                 keep(f"ray, {w} worker(s)", time.perf_counter() - t0 + ray_start, out)
@@ -132,8 +134,10 @@ def main(argv=None) -> int:
                   for w in (1, 2)}
         s1 = summaries[1]
         per_stage = {k: v for k, v in s1["seconds_per_frame"].items() if k != "warm_up (per frame)"}
-        # one warm-up per chunk; a fleet's chunks are MAX_AUTO_CHUNK frames (the bench's are tiny)
-        warm_each = s1["seconds_per_frame"].get("warm_up (per frame)", 0.0) * s1["labelled"] / max(1, s1["warm_ups"])
+        # one warm-up per chunk, measured where chunks start mid-sequence (2 workers); a fleet's
+        # chunks are MAX_AUTO_CHUNK frames
+        s2 = summaries[2]
+        warm_each = s2["seconds_per_frame"].get("warm_up (per frame)", 0.0) * s2["labelled"] / max(1, s2["warm_ups"])
         per_stage["warm_up"] = warm_each / MAX_AUTO_CHUNK
         est = estimate(per_stage, overhead=max(1.0, 1.0 / ratios[1]["steady"]))
         print(f"fleet bench: {len(specs)} sequences x {args.frames} frames at {args.width}x{args.height}, "
