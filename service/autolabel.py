@@ -154,6 +154,8 @@ def _poses(msg, field: str) -> PoseStream:
 class AutolabelServicer(pb_grpc.AutolabelServicer):
     """``factory(config)`` builds the per-call pipeline (inject a fake in tests)."""
 
+    ray = None  # a service.autolabel_ray.RayBackend: large batches are labelled on Ray
+
     def __init__(self, config: ServiceConfig | None = None, labeler_config: LabelerConfig | None = None,
                  factory: Factory | None = None):
         self.config = config or ServiceConfig()
@@ -304,7 +306,14 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
             except InputError as e:
                 abort_input(context, e)
             out = pb.AutolabelBatchResponse()
-            with self._session(call.cfg, context) as session:
+            if self.ray is not None and len(request.frames) >= self.config.ray_min_frames:
+                import contextlib
+
+                # labelled on Ray, not in this thread; the loop below reads the labels in order
+                batch = contextlib.nullcontext(self.ray.replay(self, call, request.frames))
+            else:
+                batch = self._session(call.cfg, context)
+            with batch as session:
                 for i, msg in enumerate(request.frames):
                     check_deadline(context, f"frames[{i}]")
                     out.results.append(self._label(session, call, msg, i, context))

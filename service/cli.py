@@ -91,6 +91,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     al.add_argument("--no-crf", action="store_true", help="threshold the fused label at 0.5 instead of the CRF")
     al.add_argument("--label-workers", type=int, default=ServiceConfig().label_workers,
                     help="worker processes labelling frames (each loads the backbone once)")
+    al.add_argument("--ray", dest="ray_address", metavar="ADDRESS",
+                    help="label large batches on Ray: local (start one here), auto or ray://HOST:10001")
+    al.add_argument("--ray-min-frames", type=int, default=ServiceConfig().ray_min_frames,
+                    help="AutolabelBatch calls with at least this many frames go to Ray")
+    al.add_argument("--ray-workers", type=int, default=ServiceConfig().ray_workers, help="label actors on Ray")
     _common(al, "autolabel")
     _mark_defaults(seg)
     _mark_defaults(al)
@@ -113,7 +118,9 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
                   kserve=not args.no_kserve, kserve_model_name=args.kserve_model_name)
     else:
         kw.update(params=args.params, features=args.features, components=tuple(args.components),
-                  crf=not args.no_crf, label_workers=g("label_workers", ServiceConfig().label_workers))
+                  crf=not args.no_crf, label_workers=g("label_workers", ServiceConfig().label_workers),
+                  ray_address=g("ray_address"), ray_min_frames=g("ray_min_frames", ServiceConfig().ray_min_frames),
+                  ray_workers=g("ray_workers", ServiceConfig().ray_workers))
     token_file = args.token_file
     if g("config"):
         for key, value in read_config_file(args.config).items():

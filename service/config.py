@@ -96,6 +96,9 @@ class ServiceConfig:
         """Streams allowed at once: leaves at least one worker thread to unary calls and health."""
         want = self.max_streams if self.max_streams is not None else max(1, self.workers // 2)
         return min(want, self.workers - 1)
+    ray_address: str | None = None  # label large batches on Ray: local | auto | ray://HOST:10001
+    ray_min_frames: int = 16  # AutolabelBatch calls with at least this many frames go to Ray
+    ray_workers: int = 2  # label actors the server keeps on Ray
 
     def __post_init__(self):
         for name in ("providers", "components"):
@@ -155,6 +158,8 @@ def _validate(cfg: ServiceConfig) -> None:
         math.isfinite(cfg.stream_idle_s) and cfg.stream_idle_s > 0
     ):
         raise ConfigError(f"stream_idle_s: must be a finite number > 0, got {cfg.stream_idle_s!r}")
+    _int(cfg, "ray_min_frames", 1)
+    _int(cfg, "ray_workers", 1, 4096)
     if isinstance(cfg.grace_s, bool) or not isinstance(cfg.grace_s, (int, float)) or not (
         math.isfinite(cfg.grace_s) and cfg.grace_s >= 0
     ):
@@ -162,7 +167,7 @@ def _validate(cfg: ServiceConfig) -> None:
     for name in ("reflection", "kserve", "crf", "log_json"):
         if not isinstance(getattr(cfg, name), bool):
             raise ConfigError(f"{name}: expected true/false, got {getattr(cfg, name)!r}")
-    for name in ("tls_cert", "tls_key", "model", "params", "features"):
+    for name in ("tls_cert", "tls_key", "model", "params", "features", "ray_address"):
         _opt_str(cfg, name)
     if (cfg.tls_cert is None) != (cfg.tls_key is None):
         missing = "tls_key" if cfg.tls_key is None else "tls_cert"

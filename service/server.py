@@ -323,6 +323,10 @@ def serve_autolabel(config: ServiceConfig, labeler_config=None, factory=None) ->
     servicer = autolabel.AutolabelServicer(config, labeler_config=labeler_config, factory=factory)
     if factory is None:
         autolabel.check_pipeline(servicer.base, config.components)
+    if config.ray_address:
+        from .autolabel_ray import RayBackend
+
+        servicer.ray = RayBackend(config.ray_address, config.components, config.crf, config.ray_workers)
     servicer.start()  # the workers have loaded the pipeline (backbone) before health says SERVING
 
     def reg(server, stopping):
