@@ -104,8 +104,12 @@ class LabelerConfig:
     segment_min_barrier: float = 0.2  # m, the barrier rises at least this above the centre
     segment_max_barrier_width: float = 6.0  # m, from the first segment's end to the run
     segment_min_width: float = 2.5  # m, planar length of the run
-    segment_max_width: float = 12.0  # m, longer runs are open ground, not a carriageway
+    segment_max_width: float = 7.5  # m, wider runs are open ground (a yard), not a carriageway
+    # (two lanes are ~7 m; 12 m took yards and fields on the synthetic seed-1 scenes)
     segment_min_rings: int = 3  # consecutive kept rings with overlapping runs
+    segment_height_slope: float = 0.04  # m per m outward added to the height tolerance (roll)
+    segment_max_slope: float = 0.08  # m per m, the run's fitted cross slope at most
+    segment_flatness: float = 0.08  # m, the run ends before a point this far off its line
     # Against copying the lidar's mistakes (labeler.camera.discriminant; off = as before):
     # "appearance": lidar positives only where a trajectory-vs-negatives model calls them road
     # (score > camera_filter_margin); "both": also drop lidar negatives that look like the
@@ -179,6 +183,7 @@ _NON_NEGATIVE = {
     "crop_start", "camera_ridge", "min_trajectory_length", "accumulate_frames",
     "accumulate_occlusion_margin", "accumulate_occlusion_pixels",
     "segment_min_barrier", "segment_max_barrier_width", "segment_min_rings",
+    "segment_height_slope", "segment_max_slope", "segment_flatness",
     "camera_side_negatives", "camera_side_negatives_alone",
 }
 # The choices of the string settings, listed once: the modules that act on them import them.
