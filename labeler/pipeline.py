@@ -21,6 +21,7 @@ from typing import Iterable, Sequence as _Seq
 import numpy as np
 
 from roadtrace.core.components import CAMERA, COMPONENTS, parse_components
+from roadtrace.core.errors import ConfigError
 
 from .accumulate import ScanLabel, accumulate_frame, scan_label
 from .config import LabelerConfig
@@ -125,7 +126,7 @@ class Autolabeler:
             if traj.empty:
                 continue
             grid = cam.backbone.grid_shape(frame.height, frame.width)
-            future = self._future(seq, j) if self.accumulating else None
+            future = self.future_frames(seq, j) or None
             lidar = self._camera_lidar(frame, traj, None, future)
             if cam.enough_reference(traj.mask, grid, lidar):
                 feats = cam.backbone.features(frame.image[None])[0]
@@ -231,7 +232,7 @@ class Autolabeler:
             return []
         futures = list(futures) if futures is not None else [None] * len(frames)
         if len(futures) != len(frames):
-            raise PipelineError(f"futures: {len(futures)} lists for {len(frames)} frames")
+            raise ConfigError("futures", f"{len(futures)} lists for {len(frames)} frames")
         timings = [dict() for _ in frames]
         trajs = []
         for f, t in zip(frames, timings):

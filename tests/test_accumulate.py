@@ -312,3 +312,27 @@ def test_ablation_beyond_rows_are_the_autolabel_with_the_option(small_countrysid
     known_acc = sum(int(np.isfinite(acc.label_at(seq, i).lidar).sum()) for i in range(len(seq) - 1))
     known_base = sum(int(np.isfinite(base.label_at(seq, i).lidar).sum()) for i in range(len(seq) - 1))
     assert known_acc > known_base
+
+
+def test_a_chunk_with_the_camera_warms_up_while_accumulating(small_suburb):
+    """A resumed / chunked run with the camera on and accumulation on: the warm-up reads the
+    frames after each frame it walks back to, and the chunk repeats the sequential labels."""
+    from roadtrace.labeler.layouts import open_sequence
+
+    seq = open_sequence(small_suburb)
+    cfg = seq.config.replace(accumulate_frames=2)
+    whole = Autolabeler(cfg)
+    want = [whole.label_at(seq, i) for i in range(4)]
+    chunk = Autolabeler(cfg, backbone=whole.camera.backbone)
+    assert chunk.warm_up(seq, 2) is True
+    got = chunk.label_at(seq, 2)
+    np.testing.assert_array_equal(got.lidar, want[2].lidar)
+    np.testing.assert_allclose(got.soft, want[2].soft, atol=1e-6)
+
+
+def test_futures_must_match_the_frames(drive):
+    t, fut = drive
+    lab = Autolabeler(LabelerConfig(accumulate_frames=1), components=LIDAR, crf=False)
+    with pytest.raises(ConfigError, match="futures") as ei:
+        lab.label_batch([t], futures=[[fut[0]], [fut[1]]])
+    assert ei.value.field == "futures"
