@@ -13,6 +13,7 @@ The endpoint binds the server's host (127.0.0.1 unless told otherwise) and serve
 """
 from __future__ import annotations
 
+import contextlib
 import time
 
 import grpc
@@ -77,37 +78,31 @@ class MetricsInterceptor(grpc.ServerInterceptor):
             return None
         method, m = details.method, self.m
 
-        def start():
+        @contextlib.contextmanager
+        def tracked(context):
+            """One call in flight: its latency, then its count by final status."""
             m.in_flight.labels(method).inc()
-            return time.perf_counter()
-
-        def finish(t0, context, error):
-            m.in_flight.labels(method).dec()
-            m.latency.labels(method).observe(time.perf_counter() - t0)
-            m.requests.labels(method, _code_of(context, error)).inc()
+            t0, err = time.perf_counter(), None
+            try:
+                yield
+            except BaseException as e:
+                err = e
+                raise
+            finally:
+                m.in_flight.labels(method).dec()
+                m.latency.labels(method).observe(time.perf_counter() - t0)
+                m.requests.labels(method, _code_of(context, err)).inc()
 
         def unary_out(behavior):
             def wrapped(req, context):
-                t0, err = start(), None
-                try:
+                with tracked(context):
                     return behavior(req, context)
-                except BaseException as e:
-                    err = e
-                    raise
-                finally:
-                    finish(t0, context, err)
             return wrapped
 
         def stream_out(behavior):
             def wrapped(req, context):
-                t0, err = start(), None
-                try:
+                with tracked(context):
                     yield from behavior(req, context)
-                except BaseException as e:
-                    err = e
-                    raise
-                finally:
-                    finish(t0, context, err)
             return wrapped
 
         kinds = (
