@@ -138,3 +138,9 @@ def make_frame(rings, poses: PoseStream | None = None, calib: Calibration | None
 def road_frame(**kw) -> Frame:
     """Flat road between two banks, the default fixture."""
     return make_frame(cast(boxes=banks(), **kw))
+
+
+def region(img, box):
+    """The pixels of a hand-picked image box ``(u0, u1, v0, v1)`` (u right, v down)."""
+    u0, u1, v0, v1 = box
+    return img[v0:v1, u0:u1]

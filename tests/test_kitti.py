@@ -17,16 +17,13 @@ from roadtrace.labeler.layouts import kitti
 from roadtrace.labeler.lidar import lidar_labels
 from roadtrace.labeler.trajectory import RingStatus, fit_trajectory
 
+from scans import region
+
 DATA = Path(__file__).resolve().parent / "data" / "kitti-object-000114"
 
 LANE = (560, 680, 265, 330)  # u0, u1, v0, v1
 ISLAND = (150, 400, 272, 290)
 SIDEWALK = (1050, 1240, 250, 268)
-
-
-def region(img, box):
-    u0, u1, v0, v1 = box
-    return img[v0:v1, u0:u1]
 
 
 @pytest.fixture(scope="module")

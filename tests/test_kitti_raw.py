@@ -23,6 +23,7 @@ from roadtrace.labeler.config import ConfigError, from_mapping
 from roadtrace.labeler.layouts import LayoutError, kitti, kitti360, kitti_raw, open_sequence
 from roadtrace.labeler.geometry import project_points
 from roadtrace.labeler.trajectory import fit_trajectory, future_path_length
+from scans import region
 
 try:
     from tests import kitti360_copy
@@ -40,11 +41,6 @@ PARKED_SUV = (102, 130, 60, 70)
 PARKED_CARS_FAR = (133, 150, 58, 66)
 BALLAST = (265, 300, 98, 118)  # beside the kerb
 TRACKS = (300, 397, 70, 115)
-
-
-def box(a, b):
-    u0, u1, v0, v1 = b
-    return a[v0:v1, u0:u1]
 
 
 @pytest.fixture(scope="module")
@@ -251,11 +247,11 @@ def test_lane_markings_coincide_with_high_reflectance_returns(seq, i):
 def test_label_of_frame0_driven_lane_road_parked_cars_and_verge_not(labels):
     lab = labels[0]
     for b in (LANE_NEAR, LANE_FAR):
-        assert box(lab.mask, b).mean() > 0.97
-        assert box(lab.soft, b).mean() > 0.85  # high confidence
+        assert region(lab.mask, b).mean() > 0.97
+        assert region(lab.soft, b).mean() > 0.85  # high confidence
     for b in (PARKED_SUV, PARKED_CARS_FAR, BALLAST, TRACKS):
-        assert box(lab.mask, b).mean() < 0.05
-    assert box(lab.soft, PARKED_SUV).mean() < 0.3 and box(lab.soft, TRACKS).mean() < 0.3
+        assert region(lab.mask, b).mean() < 0.05
+    assert region(lab.soft, PARKED_SUV).mean() < 0.3 and region(lab.soft, TRACKS).mean() < 0.3
     assert lab.mask[:40].mean() < 0.01  # nothing above the horizon
 
 
