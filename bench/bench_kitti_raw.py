@@ -2,7 +2,7 @@
 
     python -m bench.bench_kitti_raw [--src DATE_DIR] [--drive NAME] [--repeat 3] [--json FILE]
 
-Default source: the shared drive (../shared/data/kitti-raw-2011_09_26_drive_0001/2011_09_26,
+Default source: the 20-frame drive in a ``shared/`` folder beside the checkout, if there is one (shared/data/kitti-raw-2011_09_26_drive_0001/2011_09_26,
 20 frames, HDL-64E ~121k points per scan, 397x120 images); without it, the two frames in
 tests/data.  Per frame: reading it from disk (scan, rings, image, poses), the lidar stages
 (method steps 1-10, median of ``--repeat`` runs per frame), and the whole label
@@ -27,7 +27,7 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
-SHARED = REPO.parent.parent / "shared" / "data" / "kitti-raw-2011_09_26_drive_0001" / "2011_09_26"
+SHARED = REPO.parent / "shared" / "data" / "kitti-raw-2011_09_26_drive_0001" / "2011_09_26"
 TESTS = REPO / "tests" / "data" / "kitti-raw-2011_09_26_drive_0001" / "2011_09_26"
 DRIVE = "2011_09_26_drive_0001_sync"
 
