@@ -289,9 +289,12 @@ def read_sequence(
     if no_pose:
         checks["frames_without_pose"] = [scans[k].stem for k in no_pose]
 
+    # the whole sequence once (one UTM zone: the first record's), each frame its own tail of it
+    full = reference_poses(lat, lon, R_enu_imu, T_lidar_imu, reference)
+
     def poses_of(k: int) -> PoseStream:
         r = row_of[k]
-        return reference_poses(lat[r:], lon[r:], R_enu_imu[r:], T_lidar_imu, reference)
+        return PoseStream(full.lat[r:], full.lon[r:], full.azimuth[r:])
 
     return _sequence(seq, names, idx, scans, images, poses_of, calib, origin, cfg, checks,
                      first.shape[:2])

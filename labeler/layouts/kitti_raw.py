@@ -70,7 +70,6 @@ __all__ = [
     "read_timestamps",
     "read_oxts",
     "oxts_rotation",
-    "grid_convergence",
     "reference_poses",
     "reference_gnss2lidar",
     "rectified_calibration",
@@ -197,16 +196,6 @@ def oxts_rotation(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.nd
     return R
 
 
-def grid_convergence(lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
-    """(M,) radians: the bearing of true north in the UTM grid (clockwise from grid north),
-    in the zone of the first sample, measured from a 1e-5 degree step north."""
-    lat = np.asarray(lat, dtype=np.float64).reshape(-1)
-    lon = np.asarray(lon, dtype=np.float64).reshape(-1)
-    m = len(lat)
-    e, n = latlon_to_utm(np.concatenate([lat, lat + 1e-5]), np.concatenate([lon, lon]))
-    return np.arctan2(e[m:] - e[:m], n[m:] - n[:m])
-
-
 def reference_poses(
     lat: np.ndarray,
     lon: np.ndarray,
@@ -228,7 +217,7 @@ def reference_poses(
         return PoseStream(np.zeros(0), np.zeros(0), np.zeros(0))
     m = len(lat)
     e, n = latlon_to_utm(np.concatenate([lat, lat + 1e-5]), np.concatenate([lon, lon]))
-    beta = np.arctan2(e[m:] - e[:m], n[m:] - n[:m])  # grid_convergence, sharing the UTM call
+    beta = np.arctan2(e[m:] - e[:m], n[m:] - n[:m])  # grid convergence: true north in the grid
     c, s = np.cos(-beta), np.sin(-beta)
     Rz = np.zeros((m, 3, 3))
     Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
@@ -444,8 +433,11 @@ def read_drive(
                          frame_stamps(ddir / camera / "timestamps.txt", idx), max_time_offset)
     checks.update(layout="kitti-raw", drive=drive, camera=camera, oxts_records=len(oxts))
 
+    # the whole drive once (one UTM zone: the first record's), each frame its own tail of it
+    full = reference_poses(oxts[:, 0], oxts[:, 1], R_enu_imu, T_lidar_imu, reference)
+
     def poses_of(k: int) -> PoseStream:
-        return reference_poses(oxts[k:, 0], oxts[k:, 1], R_enu_imu[k:], T_lidar_imu, reference)
+        return PoseStream(full.lat[k:], full.lon[k:], full.azimuth[k:])
 
     return _sequence(drive, names, idx, scans, images, poses_of, calib, origin, cfg, checks,
                      first.shape[:2])
