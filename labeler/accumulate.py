@@ -245,7 +245,7 @@ def future_pixel_label(points_t: np.ndarray, values: np.ndarray, triangles: np.n
                        shape: tuple[int, int], sure: float = 0.999,
                        occluder: "Occluder | None" = None, margin: float = 1.0,
                        need: np.ndarray | None = None, hidden_out: np.ndarray | None = None,
-                       window: bool = False):
+                       window: bool = False, uv: np.ndarray | None = None):
     """Pixel label in frame t of one future frame's points already moved into frame t
     (``points_t``): its ``triangles`` whose corners are all ``visible`` and in front of the
     camera, rasterized, unknown above its farthest sure row.  ``occluder``: frame t's scan
@@ -254,9 +254,11 @@ def future_pixel_label(points_t: np.ndarray, values: np.ndarray, triangles: np.n
     its corners do not see).  ``need`` (H, W) bool: the pixels the caller will use (others
     are left unknown, unchecked).  ``hidden_out`` (H, W) bool, if given, is set where a
     pixel was found hidden.  Returns (H, W) float32, NaN unknown; with ``window`` only the
-    rows its triangles cover, as (label (h, W), first row)."""
+    rows its triangles cover, as (label (h, W), first row).  ``uv``: the points' pixels, if
+    the caller has already projected them."""
     H, W = shape
-    uv = project_points(points_t, K, extrinsics)[0]
+    if uv is None:
+        uv = project_points(points_t, K, extrinsics)[0]
     ok = np.asarray(visible, bool) & np.isfinite(uv[:, 0]) & np.isfinite(values)
     tri = np.asarray(triangles, np.int64).reshape(-1, 3)
     tri = tri[ok[tri].all(axis=1)]
@@ -392,7 +394,7 @@ def accumulate_frame(frame, traj, own_pixel: np.ndarray | None, future: list[Sca
             ring_ladder_triangles(np.stack([-np.arctan2(f.points[:, 1], f.points[:, 0]),
                                             np.zeros(len(f.points))], 1), f.ring), f.points, cfg.accumulate_max_gap)
         label, r0 = future_pixel_label(pts, f.values, tri, visible, K, ext, shape, occluder=occluder,
-                                       margin=margin, need=need, hidden_out=hidden, window=True)
+                                       margin=margin, need=need, hidden_out=hidden, window=True, uv=uv)
         _fill(out[r0:r0 + len(label)], label, cfg.accumulate_fusion)
         used = True
         entry.update(kept=int((visible & np.isfinite(uv[:, 0])).sum()), occluded=int((~visible).sum()), labelled=int(np.isfinite(label).sum()),
