@@ -12,7 +12,6 @@ from __future__ import annotations
 import itertools
 import threading
 
-import numpy as np
 
 from .codec import InputError
 

@@ -15,7 +15,6 @@ import struct
 DECODER_MAX_PIXELS = int(os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(2**26)))
 
 import cv2  # noqa: E402
-import grpc
 import numpy as np
 
 from roadtrace.core import atomic

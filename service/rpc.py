@@ -9,6 +9,7 @@ import time
 import grpc
 
 from .codec import InputError
+from .config import MAX_ID_CHARS
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +73,6 @@ def enum_value(value: int, allowed: tuple[int, ...], field: str) -> int:
 
 
 def check_id(value: str, field: str = "id") -> None:
-    from .config import MAX_ID_CHARS
 
     if len(value) > MAX_ID_CHARS:
         raise InputError(field, f"{len(value)} characters exceeds the limit of {MAX_ID_CHARS}")

@@ -13,7 +13,7 @@ from . import codec, protos
 from . import shm as shm_mod
 from .stats import ModelStats, Timer
 from .codec import InputError
-from .config import ServiceConfig
+from .config import MAX_ID_CHARS, ServiceConfig
 from .model import Segmenter
 from .rpc import (Stats, StreamLimiter, abort_input, add_service, check_deadline, check_id, enum_value,
                   status_code, wire_fields)
@@ -173,7 +173,7 @@ class SegmentServicer(pb_grpc.RoadSegmentationServicer):
                 except InputError as e:
                     self.stats.add("rejected")
                     resp = pb.SegmentResponse(
-                        id=_unwrap(req)[0].id[:256], index=i,
+                        id=_unwrap(req)[0].id[:MAX_ID_CHARS], index=i,
                         error=pb.Error(code=status_code(e).value[0], message=f"requests[{i}].{e}"),
                     )
                 yield slot.out(resp)

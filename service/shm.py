@@ -18,7 +18,6 @@ import re
 import threading
 from dataclasses import dataclass
 
-import grpc
 
 from .codec import InputError
 

@@ -26,6 +26,8 @@ from typing import Any
 import grpc
 import numpy as np
 
+from roadtrace.core.errors import ConfigError, FrameError
+
 log = logging.getLogger(__name__)
 START_TIMEOUT_S = 600.0  # a worker loading a large backbone (DINOv2 ViT-g) may take minutes
 _TICK = 0.05
@@ -57,13 +59,6 @@ class RealFactory:
         return Autolabeler(cfg, components=self.components, crf=self.crf, backbone=state)
 
 
-def _invalid_types():
-    from roadtrace.labeler.config import ConfigError
-    from roadtrace.labeler.frame import FrameError
-
-    return ConfigError, FrameError
-
-
 # ---------------------------------------------------------------------------- in the worker
 def _worker_main(conn, factory) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -73,7 +68,6 @@ def _worker_main(conn, factory) -> None:
         conn.send(("load_failed", f"{type(e).__name__}: {e}"))
         return
     conn.send(("ready", os.getpid()))
-    ConfigError, FrameError = _invalid_types()
     pipeline = None
     while True:
         try:
@@ -184,8 +178,6 @@ class _Session:
         if reply[0] == "ok":
             return reply[1], reply[2]
         if reply[0] == "frame_error":
-            from roadtrace.labeler.frame import FrameError
-
             raise FrameError(reply[1])
         if len(reply) > 2 and reply[2]:
             log.error("%s failed in the label worker: %s", what, reply[2].rstrip().splitlines()[-1])
@@ -300,7 +292,6 @@ class LocalPool:
 
     @contextlib.contextmanager
     def session(self, context, cfg):
-        ConfigError, FrameError = _invalid_types()
         try:
             pipeline = self.factory(cfg)
         except (ConfigError, FrameError, ValueError) as e:
@@ -319,7 +310,6 @@ class _LocalSession:
         self.pipeline = pipeline
 
     def label(self, frame, what: str):
-        _, FrameError = _invalid_types()
         try:
             labels = self.pipeline.label(frame)
         except FrameError:
