@@ -6,7 +6,7 @@ import pytest
 
 from roadtrace.labeler.accumulate import (
     ScanLabel, accumulate_frame, fit_vertical, fuse_accumulated, gap_triangles, occluded_by,
-    relative_pose, scan_label,
+    relative_pose,
 )
 from roadtrace.datasets.synthetic.lidar import VLP32C_ELEVATIONS
 from roadtrace.labeler.config import ConfigError, LabelerConfig

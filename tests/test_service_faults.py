@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import logging
-import queue
 import struct
 import threading
 import time

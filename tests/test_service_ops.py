@@ -6,11 +6,10 @@ import logging
 import urllib.request
 
 import grpc
-import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from test_service_support import H, W, image, model_path, segmenter  # noqa: F401
+from test_service_support import image, model_path, segmenter  # noqa: F401  (fixtures)
 
 from roadtrace.service.client import SegmentClient, segment_request
 from roadtrace.service.config import ConfigError, ServiceConfig

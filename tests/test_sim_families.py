@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from roadtrace.datasets.synthetic import CameraModel, LidarModel, Synthesizer
+from roadtrace.datasets.synthetic import LidarModel, Synthesizer
 from roadtrace.datasets.synthetic.lidar import HDL64E_ELEVATIONS, LIDARS, OS128_ELEVATIONS
 from roadtrace.datasets.synthetic.world import (
     BANK, DITCH, DRIVEWAY, FAMILIES, LOT_ALBEDO, LOT_MATERIALS, ROAD, SIDEWALK, World, family_config,
@@ -128,10 +128,12 @@ def test_curves_and_crests_are_tighter_and_steeper():
     assert grade(cc).max() > 2.0 * grade(base).max()
 
 
-def test_every_family_renders_with_its_ground_truth_the_road_class():
+def test_family_configs_apply_their_overrides_and_reject_unknown_names():
     for fam in FAMILIES:
         cfg = family_config(fam)
         assert cfg.scene in ("countryside", "suburb")
+        scene, over = FAMILIES[fam]
+        assert cfg.scene == scene and all(getattr(cfg, k) == v for k, v in over.items()), fam
     with pytest.raises(ValueError, match="family"):
         family_config("desert")
     with pytest.raises(ValueError, match="shoulder"):
