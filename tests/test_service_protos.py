@@ -1,10 +1,11 @@
 """Generated code: built from proto/ at build time, shipped in the package, never at run time."""
 from __future__ import annotations
 
-import importlib.util
+import runpy
 import shutil
 import subprocess
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -16,15 +17,12 @@ from test_service_support import REPO, python
 PKG_ROOT = Path(roadtrace.__file__).resolve().parent.parent  # where roadtrace/ is installed
 
 
-def _proto_build():
-    spec = importlib.util.spec_from_file_location("proto_build", REPO / "proto" / "build.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+# proto/build.py is a standalone script (setup.py runs it at build time); load it once.
+BUILD = SimpleNamespace(**runpy.run_path(str(REPO / "proto" / "build.py")))
 
 
 def test_installed_generated_code_matches_the_protos(tmp_path):
-    build = _proto_build()
+    build = BUILD
     build.generate(tmp_path)
     for rel in build.GENERATED:
         fresh, installed = tmp_path / rel, PKG_ROOT / rel
@@ -50,7 +48,7 @@ def test_generated_code_is_not_tracked():
 
 
 def test_a_changed_proto_changes_the_generated_code(tmp_path):
-    build = _proto_build()
+    build = BUILD
     protos_dir = tmp_path / "proto"
     shutil.copytree(REPO / "proto", protos_dir)
     seg = protos_dir / "roadtrace" / "v1" / "segmentation.proto"
@@ -63,7 +61,7 @@ def test_a_changed_proto_changes_the_generated_code(tmp_path):
 
 
 def test_broken_proto_reports_protoc_error_and_writes_nothing(tmp_path):
-    build = _proto_build()
+    build = BUILD
     protos_dir = tmp_path / "proto"
     shutil.copytree(REPO / "proto", protos_dir)
     (protos_dir / "roadtrace" / "v1" / "autolabel.proto").write_text('syntax = "proto3";\nmessage {')
