@@ -266,8 +266,9 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
     def _label(self, session, call: _Call, msg, i: int, context):
         t0 = time.perf_counter()
         res = pb.FrameResult(name=msg.name, index=i)
+        decoded = getattr(session, "frame_of", None)  # a session that decoded the call already
         try:
-            frame = self._frame(call, msg, i)
+            frame = decoded(i) if decoded is not None else self._frame(call, msg, i)
         except InputError as e:
             res.status = (pb.FRAME_STATUS_RESOURCE_EXHAUSTED if isinstance(e, TooLarge)
                           else pb.FRAME_STATUS_INVALID_ARGUMENT)

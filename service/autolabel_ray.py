@@ -18,10 +18,18 @@ from .codec import InputError
 
 class _Replay:
     """A label session (as ``service.worker``'s) that hands back labels made on Ray, frame
-    by frame in order: ``label(frame, field) -> (mask, soft)``."""
+    by frame in order: ``label(frame, field) -> (mask, soft)``.  ``frame_of(i)``: message i as
+    decoded before the work went to Ray (its InputError raised), so it is decoded once."""
 
-    def __init__(self, results: list):
+    def __init__(self, results: list, decoded: list):
         self._results = iter(results)
+        self._decoded = decoded
+
+    def frame_of(self, i: int):
+        f = self._decoded[i]
+        if isinstance(f, InputError):
+            raise f
+        return f
 
     def label(self, frame, field: str = "frame"):
         from roadtrace.core.errors import FrameError
@@ -33,8 +41,7 @@ class _Replay:
             raise r
         if isinstance(r, BaseException):
             raise PipelineFailed(f"{type(r).__name__}: {r}")
-        mask, soft = r
-        return mask, soft
+        return r
 
 
 class RayBackend:
@@ -66,13 +73,14 @@ class RayBackend:
     def replay(self, servicer, call, messages) -> _Replay:
         """Decode the call's frames (the malformed ones are left to the servicer to report),
         label the rest on Ray; the servicer's usual loop then reads the labels in order."""
-        frames = []
+        decoded = []
         for i, msg in enumerate(messages):
             try:
-                frames.append(servicer._frame(call, msg, i))
-            except InputError:
-                continue
-        return _Replay(self.label(call.cfg, frames) if frames else [])
+                decoded.append(servicer._frame(call, msg, i))
+            except InputError as e:
+                decoded.append(e)
+        frames = [f for f in decoded if not isinstance(f, InputError)]
+        return _Replay(self.label(call.cfg, frames) if frames else [], decoded)
 
     def close(self) -> None:
         import ray
