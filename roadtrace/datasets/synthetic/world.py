@@ -652,7 +652,7 @@ class World:
             out[i] = road + (SNOW * 0.95 - road) * snow_w
         i = np.nonzero(cls == BANK)[0]
         if len(i):
-            _, sp = self._gather(s[i], d[i])
+            mid_b, sp = self._gather(s[i], d[i])
             q = col(sp[SI["q"]])
             e = col(np.abs(d[i]) - sp[SI["edge"]])
             snow = snow_at(i)
@@ -666,11 +666,10 @@ class World:
             dirt = col(sp[SI["dirt"]]) * smoothstep(1.0 - e / 0.8) * col(0.6 + 0.4 * nz[3](s[i] / 1.5, d[i] / 0.3))
             out[i] = bank + (DIRT - bank) * np.clip(dirt, 0, 1)
             if self.divided:  # the median: ploughed snow, a little dirt at its feet
-                mid, _ = self._gather(s[i], d[i])
-                on_med = np.abs(d[i]) < mid[MI["mh"]] + 0.05
+                on_med = np.abs(d[i]) < mid_b[MI["mh"]] + 0.05
                 if on_med.any():
                     j = i[on_med]
-                    foot = col(smoothstep(1.0 - (mid[MI["mh"]][on_med] - np.abs(d[j])) / 0.5))
+                    foot = col(smoothstep(1.0 - (mid_b[MI["mh"]][on_med] - np.abs(d[j])) / 0.5))
                     out[j] = snow[on_med] + (DIRT - snow[on_med]) * foot * 0.35
         for c in (DITCH, YARD, FIELD):
             i = np.nonzero(cls == c)[0]
