@@ -137,12 +137,12 @@ class Chunk:
 
 def plan_jobs(specs: _Seq[RunSpec], names: _Seq[str], out_root: Path, overwrite: bool) -> list[SeqJob]:
     """Check every manifest first (a refused fleet writes nothing), then start each run."""
-    for spec, name in zip(specs, names):
-        seq = open_sequence(spec.source, spec.seq, spec.overrides)
+    seqs = [open_sequence(spec.source, spec.seq, spec.overrides) for spec in specs]  # each read once
+    for spec, name, seq in zip(specs, names, seqs):
         _check_manifest(out_root / name, spec.key(seq.config), overwrite)
     jobs = []
-    for spec, name in zip(specs, names):
-        seq, manifest, todo = start_run(spec, out_root / name, overwrite)
+    for spec, name, seq in zip(specs, names, seqs):
+        seq, manifest, todo = start_run(spec, out_root / name, overwrite, seq=seq)
         jobs.append(SeqJob(name, spec, out_root / name, seq, manifest, todo))
     return jobs
 

@@ -186,13 +186,14 @@ def _run_chunk(spec: RunSpec, out: str, indices: list[int], threads: int | None)
     return _label_indices(_WORKER["labeler"], seq, Path(out), indices)
 
 
-def start_run(spec: RunSpec, out: Path, overwrite: bool = False):
-    """Open the sequence, check and write the manifest; returns (seq, manifest, todo indices).
+def start_run(spec: RunSpec, out: Path, overwrite: bool = False, seq=None):
+    """Open the sequence (unless ``seq`` is it, already open), check and write the manifest;
+    returns (seq, manifest, todo indices).
 
     The start of every run (local, ``--workers`` or the Ray fleet): a manifest with other
     settings is refused, ``overwrite`` removes the frames already there.
     """
-    seq = open_sequence(spec.source, spec.seq, spec.overrides)
+    seq = seq if seq is not None else open_sequence(spec.source, spec.seq, spec.overrides)
     config = seq.config
     key = spec.key(config)
     _check_manifest(out, key, overwrite)
