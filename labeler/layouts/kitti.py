@@ -29,6 +29,7 @@ __all__ = [
     "GNSS2LIDAR",
     "read_velodyne",
     "recover_rings",
+    "scan_from_velodyne",
     "read_calib",
     "kitti_calibration",
     "read_objects",
@@ -182,6 +183,20 @@ def straight_ahead_poses(
     return PoseStream(lat, lon, np.full(len(s), float(azimuth)))
 
 
+def scan_from_velodyne(raw: np.ndarray, min_z: float | None, max_range: float | None) -> Scan:
+    """A Scan of a KITTI velodyne array (N, 4) in firing order: rings from the firing
+    order, then points below ``min_z`` or beyond ``max_range`` (3-D, m) dropped.
+    Non-finite points stay (the labeler counts and skips them)."""
+    ring, n_rings = recover_rings(raw[:, :3])
+    pts = raw[:, :3].astype(np.float64)
+    keep = np.ones(len(pts), dtype=bool)
+    if min_z is not None:
+        keep &= ~(pts[:, 2] < min_z)
+    if max_range is not None:
+        keep &= ~(np.einsum("ij,ij->i", pts, pts) > max_range * max_range)
+    return Scan(pts[keep], ring[keep], n_rings)
+
+
 def read_kitti_frame(
     bin_path: str | Path,
     calib_path: str | Path,
@@ -200,13 +215,7 @@ def read_kitti_frame(
     """
     import cv2
 
-    raw = read_velodyne(bin_path)
-    ring, n_rings = recover_rings(raw[:, :3])
-    pts = raw[:, :3].astype(np.float64)
-    keep = np.ones(len(pts), dtype=bool)  # non-finite points stay: the labeler counts them
-    if min_z is not None:
-        keep = ~(pts[:, 2] < min_z)
-    scan = Scan(pts[keep], ring[keep], n_rings)
+    scan = scan_from_velodyne(read_velodyne(bin_path), min_z, None)
     img = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
     if img is None:
         raise FrameError(f"image {image_path}: cannot read")

@@ -56,7 +56,7 @@ from ..config import ConfigError, LabelerConfig, from_mapping
 from ..frame import Calibration, Frame, FrameError, OriginPoints, PoseStream, Scan, Sequence
 from ..geometry import latlon_to_utm, utm_to_latlon
 from roadtrace.core import atomic
-from .kitti import read_velodyne, recover_rings
+from .kitti import read_velodyne, scan_from_velodyne
 from .native import LayoutError
 
 __all__ = [
@@ -259,20 +259,6 @@ def rectified_calibration(
     if (int(round(W)), int(round(H))) != (int(w), int(h)):
         calib = calib.resized(w / float(W), h / float(H))
     return calib
-
-
-def scan_from_velodyne(raw: np.ndarray, min_z: float | None, max_range: float | None) -> Scan:
-    """A Scan of a KITTI velodyne array (N, 4) in firing order: rings from the firing
-    order, then points below ``min_z`` or beyond ``max_range`` (3-D, m) dropped.
-    Non-finite points stay (the labeler counts and skips them)."""
-    ring, n_rings = recover_rings(raw[:, :3])
-    pts = raw[:, :3].astype(np.float64)
-    keep = np.ones(len(pts), dtype=bool)
-    if min_z is not None:
-        keep &= ~(pts[:, 2] < min_z)
-    if max_range is not None:
-        keep &= ~(np.einsum("ij,ij->i", pts, pts) > max_range * max_range)
-    return Scan(pts[keep], ring[keep], n_rings)
 
 
 def frame_stamps(path: Path, idx: list[int]) -> np.ndarray | None:
