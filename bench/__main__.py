@@ -83,7 +83,7 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
     if svc:
         lat = svc["latency"]
         d = lat["direct_session_run"]
-        for k in ("segment_raw", "segment_shm", "segment_png"):
+        for k in ("segment_raw", "segment_shm", "segment_png", "bare_grpc_raw"):
             if k not in lat:
                 continue
             v = lat[k]
@@ -97,6 +97,8 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
             out.append(("session.run throughput, 8 threads", f"{svc['direct_8_threads_rps']:.0f} req/s", ""))
         for k, t in svc.get("targets", {}).items():
             out.append((f"service target {k}", f"{t['value']:.2f}", t["target"]))
+        for k, v in svc.get("floor", {}).items():
+            out.append((f"service floor {k}", f"{v:.2f}", "(bench.bare_server)"))
         m = svc["server_rss_kib"]
         out.append((f"service RSS before / after {m['requests']} requests",
                     f"{m['before'] / 1024:.0f} / {m['after'] / 1024:.0f} MiB", f"{m['after'] / m['before']:.3f}"))

@@ -75,11 +75,14 @@ def _timed(fn, n: int, warmup: int = 10) -> list[float]:
     return out
 
 
-def _start_server(model: Path, threads: int, workers: int):
+def _start_server(model: Path, threads: int, workers: int, bare: bool = False):
+    """``roadtrace serve segment`` in a child process, or (``bare``) ``bench.bare_server``: the
+    least a gRPC server can do for the same call, the floor roadtrace's server is measured on."""
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    cmd = (["-m", "bench.bare_server", str(model)] if bare else
+           ["-m", "roadtrace.cli", "serve", "segment", "--model", str(model), "--port", "0", "--grace", "2"])
     proc = subprocess.Popen(
-        [sys.executable, "-m", "roadtrace.cli", "serve", "segment", "--model", str(model), "--port", "0",
-         "--threads", str(threads), "--workers", str(workers), "--grace", "2"],
+        [sys.executable, *cmd, "--threads", str(threads), "--workers", str(workers)],
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     line = proc.stdout.readline()
@@ -261,13 +264,17 @@ def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, m
     img = _image(h, w)
     png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes()
     proc, target = _start_server(model, threads, workers=9)
+    bare_proc, bare_target = _start_server(model, threads, workers=9, bare=True)
     try:
-        with SegmentClient(target, timeout=30) as c, c.shared_memory(h, w) as shm:
+        with SegmentClient(target, timeout=30) as c, c.shared_memory(h, w) as shm, \
+                SegmentClient(bare_target, timeout=30) as bare:
             direct_mask = sess.run(["mask"], {"image": img[None]})[0][0] != 0
             if not np.array_equal(c.segment(img, raw_mask=True).mask, direct_mask):
                 raise RuntimeError("the service's mask differs from the direct run")
             if not np.array_equal(shm.segment(img).mask, direct_mask):
                 raise RuntimeError("the service's shared-memory mask differs from the direct run")
+            if not np.array_equal(bare.segment(img, raw_mask=True).mask, direct_mask):
+                raise RuntimeError("the bare server's mask differs from the direct run")
             raw_req = segment_request(img, raw_mask=True)
             png_req = segment_request(png)
             feed = {"image": img[None]}
@@ -282,6 +289,7 @@ def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, m
                 "segment_raw": lambda: c.stub.Segment(raw_req, timeout=30),
                 "segment_shm": via_shm,
                 "segment_png": lambda: c.stub.Segment(png_req, timeout=30),
+                "bare_grpc_raw": lambda: bare.stub.Segment(raw_req, timeout=30),
             }, latency_n)
             server_side = {"segment_raw": _server_overhead(target, lambda: c.stub.Segment(raw_req, timeout=30)),
                            "segment_shm": _server_overhead(target, via_shm),
@@ -289,16 +297,18 @@ def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, m
             direct8 = _direct_throughput(sess, img, 8, throughput_s)
             tput = {str(k): _throughput(target, img, k, throughput_s) for k in (1, 2, 4, 8)}
             tput["8 shm"] = _throughput(target, img, 8, throughput_s, shm=True)
+            tput["8 bare"] = _throughput(bare_target, img, 8, throughput_s)
             rss_before = rss_kib(proc.pid)
             for _ in range(memory_n):
                 c.stub.Segment(raw_req, timeout=30)
             rss_after = rss_kib(proc.pid)
     finally:
         _stop(proc)
+        _stop(bare_proc)
     summary = {k: {"p50_ms": _pct(v, 50), "p99_ms": _pct(v, 99), "min_ms": min(v), "n": len(v)}
                for k, v in lat.items()}
     d50, d99 = summary["direct_session_run"]["p50_ms"], summary["direct_session_run"]["p99_ms"]
-    for k in ("segment_raw", "segment_shm", "segment_png"):
+    for k in ("segment_raw", "segment_shm", "segment_png", "bare_grpc_raw"):
         summary[k]["ratio_p50"] = summary[k]["p50_ms"] / d50
         summary[k]["ratio_p99"] = summary[k]["p99_ms"] / d99
     targets = {
@@ -312,6 +322,16 @@ def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, m
         "clients8_vs_direct8_threads": (tput["8"] / direct8, ">= 0.90"),
         "clients8_shm_vs_direct8_threads": (tput["8 shm"] / direct8, ">= 0.90"),
     }
+    b50 = summary["bare_grpc_raw"]["p50_ms"]
+    # the floor: what the transport alone adds on this machine, and roadtrace above it
+    floor = {
+        "bare_grpc_overhead_p50_ms": b50 - d50,
+        "raw_above_bare_p50_ms": summary["segment_raw"]["p50_ms"] - b50,
+        "shm_vs_bare_p50_ms": summary["segment_shm"]["p50_ms"] - b50,
+        "clients8_bare_vs_direct8_threads": tput["8 bare"] / direct8,
+        "clients8_vs_bare8": tput["8"] / tput["8 bare"],
+        "clients8_shm_vs_bare8": tput["8 shm"] / tput["8 bare"],
+    }
     lr = None
     if lraspp:
         lr_path = lraspp if isinstance(lraspp, Path) else lraspp_model(Path(tmp.name) / "lraspp.onnx", h, w)
@@ -324,7 +344,7 @@ def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, m
         "model": f"generated contract model {h}x{w}" if generated else str(model),
         "input": [h, w], "onnxruntime_threads": threads, "cpu_count": os.cpu_count(),
         "platform": platform.platform(), "onnxruntime": ort.__version__,
-        "latency": summary, "server_side_overhead_ms": server_side, "throughput_rps": tput,
+        "latency": summary, "server_side_overhead_ms": server_side, "floor": floor, "throughput_rps": tput,
         "direct_8_threads_rps": direct8, "lraspp": lr,
         "targets": {k: {"value": v, "target": t} for k, (v, t) in targets.items()},
         "server_rss_kib": {"before": rss_before, "after": rss_after, "requests": memory_n,
@@ -381,6 +401,8 @@ def main(argv: list[str] | None = None) -> int:
         lr = r["lraspp"]
         print(f"LRASPP-MobileNetV3 (random weights): session.run p50 {lr['direct_p50_ms']:.1f} ms, "
               f"Segment raw p50 {lr['segment_raw_p50_ms']:.1f} ms")
+    print("against a bare gRPC + onnxruntime server (bench.bare_server; the transport's floor here): " +
+          ", ".join(f"{k} {v:.2f}" for k, v in r["floor"].items()))
     print(f"{'target':<30}{'value':>9}  target")
     for k, v in r["targets"].items():
         print(f"{k:<30}{v['value']:>9.2f}  {v['target']}")
