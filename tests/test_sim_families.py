@@ -8,7 +8,7 @@ import pytest
 from roadtrace.datasets.synthetic import LidarModel, Synthesizer
 from roadtrace.datasets.synthetic.lidar import HDL64E_ELEVATIONS, LIDARS, OS128_ELEVATIONS
 from roadtrace.datasets.synthetic.world import (
-    BANK, DITCH, DRIVEWAY, FAMILIES, LOT_ALBEDO, LOT_MATERIALS, ROAD, SIDEWALK, World, family_config,
+    BANK, DITCH, DRIVEWAY, FAMILIES, LOT_ALBEDO, LOT_MATERIALS, ROAD, SIDEWALK, SKY, World, family_config,
 )
 
 S = np.arange(20.0, 1180.0, 1.0)
@@ -159,3 +159,39 @@ def test_lidar_layouts_and_camera_field_of_view_are_parameters(tmp_path):
     assert fr.calib.K[0, 0] == pytest.approx(100.0 / np.tan(np.radians(30.0)), rel=1e-6)
     assert seq.name == "flat-shoulder-2"
     assert main(["synth", str(tmp_path / "bad"), "--fov", "10", "--frames", "1", "--quiet"]) == 2
+
+
+def test_lidar_mounting_height_is_a_parameter_the_sequence_records(tmp_path):
+    """KITTI's HDL-64E sits 1.73 m up: the ground near the car reads 1.73 m below the sensor,
+    the sequence records matching wheel points, and the labeler reading it follows them (with
+    the 2.1 m defaults the trajectory points would float 0.37 m under the road)."""
+    from roadtrace.cli import main
+    from roadtrace.core.metrics import confusion
+    from roadtrace.labeler.layouts import open_sequence
+    from roadtrace.labeler.pipeline import Autolabeler
+
+    out = tmp_path / "h173"
+    assert main(["synth", str(out), "--family", "countryside", "--frames", "1", "--seed", "3",
+                 "--width", "306", "--height", "100", "--lidar", "hdl64e", "--quiet"]) == 0
+    fr = open_sequence(out)[0]
+    assert fr.origin.center[2] == pytest.approx(-1.73) and fr.origin.left_wheel[1] == 1.0
+    p = fr.scan.points
+    near = (np.hypot(p[:, 0], p[:, 1]) < 8.0) & (np.abs(p[:, 1]) < 1.5) & (p[:, 0] > 3.0)
+    assert near.sum() > 50 and np.median(p[near, 2]) == pytest.approx(-1.73, abs=0.08)
+    # seed 3 snows: flakes echo in front of the ground, never under it (one under the road
+    # was a 64-beam ring's only centre candidate and cut the trajectory to one ring)
+    syn = Synthesizer(frames=1, seed=3, width=306, height=100, config=family_config("countryside"),
+                      lidar=LidarModel(elevations=LIDARS["hdl64e"], height=1.73))
+    sim = syn.render(0)
+    q, sky = sim.scan.points, sim.lidar.cls == SKY
+    assert syn.look.weather == "snowfall" and sky.sum() > 20
+    assert not np.any((np.hypot(q[:, 0], q[:, 1]) < 20.0) & (q[:, 2] < -1.73 - 0.6))
+    labels = Autolabeler(components=("height", "gradient"), crf=False).label(fr)
+    assert len(labels.trajectory.ring) > 10  # the 64 rings walk out (one ring before the flake fix)
+    assert labels.trajectory.origin_left[2] == pytest.approx(-1.73)  # the polygon starts on the ground
+    assert confusion(labels.mask, fr.gt_mask).scores()["iou"] > 0.8
+    # the default height is unchanged and records nothing (earlier sequences stay byte-identical)
+    syn = Synthesizer(frames=1, seed=3, width=306, height=100)
+    assert syn.params == {} and syn.lidar_model.height == 2.1
+    with pytest.raises(ValueError, match="height"):
+        LidarModel(height=0.1)

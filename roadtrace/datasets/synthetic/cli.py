@@ -14,7 +14,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "flush-yards, flush-country, divided, parked, curves-crests, bare-road; "
                              "overrides --scene")
     parser.add_argument("--lidar", choices=("vlp16", "vlp32c", "hdl64e", "os128"), default="vlp32c",
-                        help="beam layout (default vlp32c), mounted 2.1 m over the ground")
+                        help="beam layout (default vlp32c)")
+    parser.add_argument("--lidar-height", dest="lidar_height", type=float, default=None,
+                        help="lidar mounting height over the ground, m (default: the sensor's, 2.1; "
+                             "hdl64e 1.73 as on KITTI's car); the sequence records its wheel points")
     parser.add_argument("--fov", type=float, default=None,
                         help="camera horizontal field of view in degrees (default 87, f = 640 px at 1224)")
     parser.add_argument("--camera-z", dest="camera_z", type=float, default=-0.3,
@@ -39,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     import math
 
     from .camera import CameraModel
-    from .lidar import LIDARS, LidarModel
+    from .lidar import LIDARS, MOUNT_HEIGHTS, LidarModel
     from .scene import Synthesizer
     from .world import SceneConfig, family_config
 
@@ -64,7 +67,10 @@ def run(args: argparse.Namespace) -> int:
         camera = CameraModel(width=args.width, height=args.height, focal=focal,
                              position=(0.5, 0.0, float(args.camera_z)))
         syn = Synthesizer(cfg.scene, frames=args.frames, seed=args.seed, every=args.every,
-                          config=cfg, lidar=LidarModel(elevations=LIDARS[args.lidar]), camera=camera)
+                          config=cfg, camera=camera,
+                          lidar=LidarModel(elevations=LIDARS[args.lidar],
+                                           height=MOUNT_HEIGHTS[args.lidar] if args.lidar_height is None
+                                           else args.lidar_height))
     except ValueError as e:
         print(f"synth: {e}", file=sys.stderr)
         return 2

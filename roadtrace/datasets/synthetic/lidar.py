@@ -17,13 +17,17 @@ VLP32C_ELEVATIONS = (
     1.667, 2.333, 3.333, 4.667, 7.0, 10.333, 15.0,
 )
 
-# Other sensors (beam elevations, degrees, lowest first), all mounted like the VLP-32C.
+# Other sensors (beam elevations, degrees, lowest first); mounted like the VLP-32C (2.1 m up)
+# unless ``LidarModel.height`` says otherwise (KITTI's HDL-64E: ``MOUNT_HEIGHTS``).
 VLP16_ELEVATIONS = tuple(float(x) for x in np.arange(-15.0, 15.1, 2.0))
 # HDL-64E (KITTI's): an upper block of 32 beams from +2 to -8.33 deg, a lower one to -24.8.
 HDL64E_ELEVATIONS = tuple(sorted(
     [round(2.0 - i * (10.33 / 31), 3) for i in range(32)]
     + [round(-8.83 - i * (15.97 / 31), 3) for i in range(32)]))
 OS128_ELEVATIONS = tuple(round(float(x), 3) for x in np.linspace(-22.5, 22.5, 128))
+# Where each sensor is mounted by default (m above the ground): KITTI's HDL-64E at 1.73 m,
+# the others on a roof rack like the paper's car.
+MOUNT_HEIGHTS = {"vlp16": 2.1, "vlp32c": 2.1, "hdl64e": 1.73, "os128": 2.1}
 LIDARS = {"vlp16": VLP16_ELEVATIONS, "vlp32c": VLP32C_ELEVATIONS, "hdl64e": HDL64E_ELEVATIONS,
           "os128": OS128_ELEVATIONS}
 
@@ -40,6 +44,7 @@ class LidarModel:
     dropout: float = 0.02  # random loss of returns
     max_range: float = 160.0  # m, for a bright target at normal incidence
     min_range: float = 1.0  # m
+    height: float = 2.1  # m, the sensor's origin above the ground under the vehicle (KITTI's HDL-64E: 1.73)
 
     def __post_init__(self):
         el = np.asarray(self.elevations, float)
@@ -49,6 +54,8 @@ class LidarModel:
             raise ValueError(f"azimuth_step: must lie in [0.01, 5] degrees, got {self.azimuth_step}")
         if self.range_noise < 0 or self.beam_bias < 0 or not 0 <= self.dropout < 1:
             raise ValueError("range_noise/beam_bias/dropout: need noise >= 0 and 0 <= dropout < 1")
+        if not 0.5 <= self.height <= 4.0:
+            raise ValueError(f"height: the lidar's mounting height must lie in [0.5, 4] m, got {self.height}")
         if not 0 < self.min_range < self.max_range:
             raise ValueError(f"max_range: must exceed min_range ({self.min_range}), got {self.max_range}")
 
@@ -182,8 +189,12 @@ def simulate_scan(
     prim = hits.prim.copy()
     wpts = hits.point.copy()
     if snowfall:
-        flakes = rng.random(n) < 0.0015
-        rng_meas = np.where(flakes & (~keep | (t > 3.0)), rng.uniform(1.5, 12.0, n), rng_meas)
+        drawn = rng.random(n) < 0.0015
+        flake_range = rng.uniform(1.5, 12.0, n)
+        # a flake echoes only in front of what the beam hits (behind the ground it would read
+        # as a point under the road: on a 64-beam scan, a ring's only centre candidate)
+        flakes = drawn & (flake_range < np.where(finite, t, np.inf))
+        rng_meas = np.where(flakes, flake_range, rng_meas)
         cls[flakes] = SKY
         prim[flakes] = -1
         keep = keep | flakes

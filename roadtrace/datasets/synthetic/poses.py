@@ -2,8 +2,10 @@
 
 Vehicle geometry (the lidar frame is the body frame: x forward, y left, z up):
 
-* the lidar is ``LIDAR_HEIGHT`` (2.1 m) above the ground point it drives over, so the
-  front-axle centre (2 m ahead) is at (2, 0, -2.1) on flat ground: LabelerConfig's defaults;
+* the lidar is ``LIDAR_HEIGHT`` (2.1 m; ``LidarModel.height`` sets another) above the ground
+  point it drives over, so the front-axle centre (2 m ahead) is at (2, 0, -2.1) on flat
+  ground: LabelerConfig's defaults (a sequence with another height records its origin points
+  in its ``sequence.json`` params);
 * the GNSS antenna is at ``ANTENNA`` in the lidar frame, on the vehicle's centre line, so
   the future antenna positions trace the ground path of the vehicle's centre line;
 * ``GNSS2LIDAR`` maps the GNSS vehicle frame (x right, y forward) to the lidar frame:
@@ -84,8 +86,10 @@ class Drive:
     origin_en: tuple[float, float]  # UTM easting/northing of world (0, 0)
 
 
-def drive(world: World, frames: int, every: float, seed: int, s_first: float, tail: float = 125.0) -> Drive:
-    """Drive the ego lane from ``s_first - 20`` to ``tail`` metres past the last frame."""
+def drive(world: World, frames: int, every: float, seed: int, s_first: float, tail: float = 125.0,
+          lidar_height: float = LIDAR_HEIGHT) -> Drive:
+    """Drive the ego lane from ``s_first - 20`` to ``tail`` metres past the last frame, the
+    lidar ``lidar_height`` metres above the ground under the vehicle."""
     streams = Streams(seed, 2)
     rng = streams("main")
     dt = 1.0 / GNSS_RATE
@@ -126,7 +130,7 @@ def drive(world: World, frames: int, every: float, seed: int, s_first: float, ta
     roll = np.arctan((z_left - z_right) / 1.7) + ar1(streams("roll"), n, np.deg2rad(0.08), 0.5 * GNSS_RATE)
     R = np.stack([body_rotation(a, b, c) for a, b, c in zip(yaw, pitch, roll)])
     ground = np.column_stack([xy, z_ground])
-    lidar = ground + R @ np.array([0.0, 0.0, LIDAR_HEIGHT])
+    lidar = ground + R @ np.array([0.0, 0.0, lidar_height])
     antenna = lidar + R @ ANTENNA
     # recorded stream: a few cm of smooth position noise, ~0.15 degree of heading noise
     e0, n0 = latlon_to_utm(np.array([ORIGIN_LATLON[0]]), np.array([ORIGIN_LATLON[1]]))

@@ -16,7 +16,7 @@ from roadtrace.labeler.frame import Calibration, Frame, OriginPoints, PoseStream
 from . import props
 from .camera import CameraModel, CameraView, Look, render
 from .lidar import LidarModel, LidarReturns, simulate_scan
-from .poses import GNSS2LIDAR, Drive, drive
+from .poses import GNSS2LIDAR, LIDAR_HEIGHT, Drive, drive
 from .world import SDGrid, SceneConfig, World
 
 S_FIRST = 150.0  # m of road before the first frame (the lidar sees behind too)
@@ -63,7 +63,8 @@ class Synthesizer:
         self.camera_model = camera or CameraModel(width=width, height=height)
         length = S_FIRST + (frames - 1) * every + CAMERA_RANGE + 20.0
         self.world = World(self.config, length, self.seed)
-        self.drive: Drive = drive(self.world, self.n_frames, self.every, self.seed, S_FIRST)
+        self.drive: Drive = drive(self.world, self.n_frames, self.every, self.seed, S_FIRST,
+                                  lidar_height=self.lidar_model.height)
         self.look = Look.draw(np.random.default_rng([self.seed, 4]), self.config.weather)
         cam = self.camera_model
         self.calib = Calibration(cam.K, np.zeros(5), cam.extrinsics, GNSS2LIDAR.copy())
@@ -156,10 +157,10 @@ class Synthesizer:
 
     def frame(self, i: int, sim: SimFrame | None = None, config=None) -> Frame:
         """Frame i as the labeler sees it (poses from the frame's pose on)."""
-        from roadtrace.labeler.config import LabelerConfig
+        from roadtrace.labeler.config import from_mapping
 
         sim = sim or self.render(i)
-        origin = OriginPoints.from_config(config or LabelerConfig())
+        origin = OriginPoints.from_config(config or from_mapping(self.params))
         return Frame(sim.name, sim.image, sim.scan, self.poses[sim.pose_id:], self.calib, origin, sim.gt_mask)
 
     def write(self, out_dir: str | Path, name: str | None = None, progress=None) -> Path:
@@ -168,13 +169,25 @@ class Synthesizer:
 
         out_dir = Path(out_dir)
         name = name or f"{self.config.scene}-{self.seed}"
-        with SequenceWriter(out_dir, name, self.calib, self.poses, self.lidar_model.n_rings, params=None) as wr:
+        with SequenceWriter(out_dir, name, self.calib, self.poses, self.lidar_model.n_rings,
+                            params=self.params or None) as wr:
             for i in range(self.n_frames):
                 f = self.render(i)
                 wr.add(f.name, f.image, f.scan, f.pose_id, gt_mask=f.gt_mask)
                 if progress is not None:
                     progress(i)
         return out_dir
+
+    @property
+    def params(self) -> dict:
+        """Labeler parameters that belong to this recording: the wheel-contact points when the
+        lidar is not mounted at the labeler's default 2.1 m (empty otherwise, so sequences at
+        the default height stay byte-identical to earlier ones)."""
+        h = float(self.lidar_model.height)
+        if abs(h - LIDAR_HEIGHT) < 1e-9:
+            return {}
+        return {"center_scan_loc": [2.0, 0.0, -h], "l_wheel_scan_loc": [2.0, 1.0, -h],
+                "r_wheel_scan_loc": [2.0, -1.0, -h]}
 
     def describe(self) -> dict:
         w = self.world
