@@ -195,3 +195,67 @@ def test_lidar_mounting_height_is_a_parameter_the_sequence_records(tmp_path):
     assert syn.params == {} and syn.lidar_model.height == 2.1
     with pytest.raises(ValueError, match="height"):
         LidarModel(height=0.1)
+
+
+def test_side_streets_are_flush_paved_like_the_road_cleared_and_not_ground_truth():
+    """A crossing side street: flush with the road, its surface the road's own, no trees,
+    houses or signs on it, and beyond the main road's edge line not road (docs/sim.md)."""
+    w = _world("side-streets", seed=4, length=3000.0)
+    assert len(w.side_streets) >= 8
+    by_s = {}
+    for k, a, b in w.side_streets:
+        by_s.setdefault(a, set()).add(k)
+    assert any(v == {0, 1} for v in by_s.values())  # intersections: streets on both sides
+    assert any(len(v) == 1 for v in by_s.values())  # T junctions
+    road_alb, street_alb = [], []
+    for k, a, b in w.side_streets[:6]:
+        sg = 1.0 if k == 0 else -1.0
+        sm = np.linspace(a + 1.0, b - 1.0, 9)
+        cs = w.cross_section(sm, k)
+        z_in, c_in = w.surface(sm, sg * (cs["edge"] - 0.05))
+        assert np.all(c_in == ROAD)
+        for off in (1.0, 5.0, 20.0, 35.0):
+            z, cls = w.surface(sm, sg * (cs["edge"] + off))
+            assert np.all(cls == DRIVEWAY), (k, a, off)  # not road: beyond the edge line
+            if off <= 5.0:
+                assert np.abs(z - z_in).max() < 0.06  # flush: no curb, bank or ditch
+        d_st = sg * (cs["edge"] + 5.0)
+        street_alb.append(w.albedo(sm, d_st, np.full(len(sm), DRIVEWAY), sm, d_st, 0.01).mean())
+        d_rd = sg * (cs["edge"] - 0.3)  # the road beside it, outside the tyre tracks
+        road_alb.append(w.albedo(sm, d_rd, np.full(len(sm), ROAD), sm, d_rd, 0.01).mean())
+    # paved like the road: the street's albedo is the untracked road's, not a lot material's
+    assert np.median(street_alb) == pytest.approx(np.median(road_alb), rel=0.25)
+    # nothing stands on a street (houses, trees, signs, fences) within its first 30 m
+    k, a, b = w.side_streets[0]
+    sm = np.linspace(a + 0.5, b - 0.5, 6)
+    cs = w.cross_section(sm, k)
+    sg = 1.0 if k == 0 else -1.0
+    pts = np.concatenate([w.sd_to_xy(sm, sg * (cs["edge"] + off)) for off in (2.0, 10.0, 20.0, 30.0)])
+    dist = np.min(np.linalg.norm(w._obj_centres[None, :, :2] - pts[:, None, :], axis=2), axis=1)
+    assert dist.min() > 1.0
+    # the original suburb has no side streets
+    assert World(family_config("suburb"), 600.0, 4).side_streets == []
+
+
+def test_vibration_family_shakes_most_sweeps():
+    """The `vibration` family: most sweeps oscillate in pitch by 0.1-0.3 degrees (rings ripple,
+    paper Fig. 7a), the same world without it does not; the ground truth is unchanged."""
+    def ripple(cfg):
+        quiet = LidarModel(azimuth_step=0.5, range_noise=0.0, beam_bias=0.0, dropout=0.0)
+        syn = Synthesizer(frames=4, seed=5, width=153, height=50, config=cfg, lidar=quiet)
+        out = []
+        for i in range(4):
+            f = syn.render(i)
+            p, r = f.scan.points, f.scan.ring
+            az = np.degrees(np.arctan2(p[:, 1], p[:, 0]))
+            m = (r == 4) & (np.abs(az) < 25.0) & (f.lidar.cls == ROAD)  # ring 4 on the road ahead
+            rr = np.hypot(p[m, 0], p[m, 1])
+            out.append(np.std(rr - np.polyval(np.polyfit(az[m], rr, 4), az[m])))  # minus the road's shape
+        return np.array(out), f.gt_mask
+
+    shaken, gt_a = ripple(family_config("vibration"))
+    calm, gt_b = ripple(family_config("vibration", vibration_prob=0.0))
+    assert (shaken > 2 * calm).sum() >= 2, (shaken, calm)
+    assert np.array_equal(gt_a, gt_b)
+    with pytest.raises(ValueError, match="vibration_deg"):
+        family_config("vibration", vibration_deg=(0.3, 0.1))

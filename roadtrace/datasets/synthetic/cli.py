@@ -11,7 +11,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", choices=("countryside", "suburb"), default="countryside")
     parser.add_argument("--family", default=None,
                         help="scene family (docs/sim.md): countryside, suburb, flat-shoulder, low-shoulder, "
-                             "flush-yards, flush-country, divided, parked, curves-crests, bare-road; "
+                             "flush-yards, flush-country, divided, parked, curves-crests, bare-road, side-streets, "
+                             "vibration; "
                              "overrides --scene")
     parser.add_argument("--lidar", choices=("vlp16", "vlp32c", "hdl64e", "os128"), default="vlp32c",
                         help="beam layout (default vlp32c)")

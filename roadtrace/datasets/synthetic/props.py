@@ -124,9 +124,10 @@ def populate(world, streams) -> list[ob.Prim]:
         sp = world.side_params(s, side)
         d = sign(side) * (sp[SI["edge"], 0] + rng.uniform(0.6, 1.4))
         p, h = world.place(s, d)
-        out.append(pole(p, 2.2, 0.035, METAL))
         plate = [(0.05, 0.15, 0.55), (0.75, 0.6, 0.05), (0.6, 0.05, 0.04)][int(rng.integers(3))]
-        out.append(ob.box(p + np.array([0, 0, 2.0]), h + np.pi / 2, (0.7, 0.04, 0.7), ob.POLE, plate))
+        if not world.in_side_street(s, side):
+            out.append(pole(p, 2.2, 0.035, METAL))
+            out.append(ob.box(p + np.array([0, 0, 2.0]), h + np.pi / 2, (0.7, 0.04, 0.7), ob.POLE, plate))
         s += rng.uniform(120.0, 300.0)
 
     # trees: scattered spruces in the field / yard zone and at the forest edge
@@ -144,7 +145,9 @@ def populate(world, streams) -> list[ob.Prim]:
             d = _offroad(world, s, side, extra)
             p, _ = world.place(s, d)
             hgt = rng.uniform(3.0, 14.0)
-            out.extend(spruce(p, hgt, hgt * rng.uniform(0.16, 0.24)))
+            crown = hgt * rng.uniform(0.16, 0.24)
+            if not world.in_side_street(s, side, margin=3.0):
+                out.extend(spruce(p, hgt, crown))
             s += rng.exponential(1.0 / density)
 
     # the forest's front row: spruces standing in front of the canopy heightfield
@@ -160,6 +163,8 @@ def populate(world, streams) -> list[ob.Prim]:
                     d = _offroad(world, s + rng.uniform(-1.0, 1.0), side, extra)
                     p, _ = world.place(s, d)
                     hgt = rng.uniform(6.0, 17.0)
+                    if world.in_side_street(s, side, margin=3.0):
+                        continue
                     out.append(ob.Cone(ob.TREE, np.array([0.03, 0.055, 0.035]), "spruce", (), p[:2].copy(),
                                        hgt * rng.uniform(0.15, 0.21), p[2] + 0.35, p[2] + hgt))
             s += rng.uniform(2.5, 4.5)
@@ -178,16 +183,19 @@ def populate(world, streams) -> list[ob.Prim]:
             p, h = world.place(sc, d)
             color = HOUSE_COLORS[int(rng.integers(len(HOUSE_COLORS)))]
             roof = (0.8, 0.82, 0.86) if rng.random() < 0.7 else (0.12, 0.12, 0.13)
-            out.extend(house(world, p, h + rng.uniform(-0.08, 0.08), length, depth,
-                             rng.uniform(2.7, 5.5), rng.uniform(1.5, 3.0), color, roof))
+            if not world.in_side_street(sc, side, margin=length / 2 + 1.0):
+                out.extend(house(world, p, h + rng.uniform(-0.08, 0.08), length, depth,
+                                 rng.uniform(2.7, 5.5), rng.uniform(1.5, 3.0), color, roof))
         elif not sub and a > 0 and rng.random() < 0.5:
             sc = 0.5 * (a + b)
             depth = rng.uniform(8.0, 11.0)
             d = _offroad(world, sc, side, rng.uniform(15.0, 30.0))
             p, h = world.place(sc, d)
             color = HOUSE_COLORS[int(rng.integers(len(HOUSE_COLORS)))]
-            out.extend(house(world, p, h + rng.uniform(-0.3, 0.3), rng.uniform(9.0, 14.0), depth,
-                             rng.uniform(2.8, 5.0), rng.uniform(1.8, 3.0), color, (0.8, 0.82, 0.86)))
+            parts = house(world, p, h + rng.uniform(-0.3, 0.3), rng.uniform(9.0, 14.0), depth,
+                          rng.uniform(2.8, 5.0), rng.uniform(1.8, 3.0), color, (0.8, 0.82, 0.86))
+            if not world.in_side_street(sc, side, margin=8.0):
+                out.extend(parts)
         if sub and rng.random() < 0.55:
             hedge = rng.random() < 0.35
             spans = [(s0 + 0.3, s1 - 0.3)]
@@ -201,6 +209,8 @@ def populate(world, streams) -> list[ob.Prim]:
                 edges = np.linspace(lo, hi, n_piece + 1)
                 for pos, end in zip(edges[:-1], edges[1:]):
                     mid_s = 0.5 * (pos + end)
+                    if world.in_side_street(mid_s, side, margin=2.5):
+                        continue
                     d = _offroad(world, mid_s, side, -0.1)
                     p, h = world.place(mid_s, d)
                     if hedge:

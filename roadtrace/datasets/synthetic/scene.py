@@ -148,7 +148,7 @@ class Synthesizer:
         yaw = float(np.arctan2(R_wl[1, 0], R_wl[0, 0]))
         grid = self._grid(L[:2], C[:2], yaw)
         prims = self.world.objects_near(L[:2], CAMERA_RANGE + 20.0) + self.dynamic_objects(i)
-        vib = rng.uniform(0.04, 0.1) if rng.random() < self.config.vibration_prob else 0.0
+        vib = rng.uniform(*self.config.vibration_deg) if rng.random() < self.config.vibration_prob else 0.0
         ret = simulate_scan(self.world, grid, prims, L, R_wl, self.lidar_model, rng,
                             vibration=vib, snowfall=self.look.weather == "snowfall", bias_seed=self.seed)
         view = render(self.world, grid, prims, R_wc, C, self.camera_model, self.look, rng, CAMERA_RANGE)

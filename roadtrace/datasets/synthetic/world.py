@@ -53,11 +53,14 @@ class SceneConfig:
     weather: str | None = None  # overcast | sunny | snowfall; None: drawn per sequence
     surface: str | None = None  # snowy | mixed | slushy road surface; None: drawn per sequence
     vibration_prob: float = 0.1  # per frame: lidar vibration (ring ripple, paper Fig. 7a)
+    vibration_deg: tuple[float, float] = (0.04, 0.1)  # its pitch amplitude, degrees (drawn per frame)
     # --- scene families (docs/sim.md "Scene families"); the defaults give the original world
     shoulder: str = "bank"  # bank | flat (0-5 cm step, ditch or level field at the edge) | lower (0-5 cm below)
     flush_lots: bool = False  # yards / parking lots flush with the road, of other materials
     divided: bool = False  # two carriageways with a snowbank between them (two-lane)
     relief: float = 1.0  # scale of the vertical profile (crests) — 1: the original grades
+    side_streets_per_km: float = 0.0  # crossing side streets per km and side (ground truth: not road)
+    crossroads_prob: float = 0.5  # share of side streets met by one on the other side (an intersection)
 
     def __post_init__(self):
         if self.scene not in SCENES:
@@ -83,6 +86,13 @@ class SceneConfig:
             raise ValueError(f"surface: must be one of {SURFACES}, got {self.surface!r}")
         if self.shoulder not in SHOULDERS:
             raise ValueError(f"shoulder: must be one of {SHOULDERS}, got {self.shoulder!r}")
+        lo, hi = self.vibration_deg
+        if not 0.0 < lo <= hi <= 1.0:
+            raise ValueError(f"vibration_deg: need 0 < min <= max <= 1 degree, got {self.vibration_deg}")
+        if not 0.0 <= self.side_streets_per_km <= 20.0:
+            raise ValueError(f"side_streets_per_km: must lie in [0, 20], got {self.side_streets_per_km}")
+        if not 0.0 <= self.crossroads_prob <= 1.0:
+            raise ValueError(f"crossroads_prob: must lie in [0, 1], got {self.crossroads_prob}")
         if not 0.0 <= self.relief <= 5.0:
             raise ValueError(f"relief: must lie in [0, 5], got {self.relief}")
 
@@ -114,6 +124,8 @@ FAMILIES = {
     "parked": ("suburb", dict(two_lane=True, parked_per_km=80.0)),
     "curves-crests": ("countryside", dict(min_radius=45.0, relief=2.5)),
     "bare-road": ("suburb", dict(surface="bare")),
+    "side-streets": ("suburb", dict(side_streets_per_km=6.0)),
+    "vibration": ("countryside", dict(vibration_prob=0.8, vibration_deg=(0.1, 0.3))),
 }
 
 
@@ -220,6 +232,7 @@ class World:
         self.noise = [ValueNoise2D(noise_rng) for _ in range(6)]
         self._tables(streams)
         self.lots: list[tuple[int, float, float, float, float]] = []  # side, s0, s1, drive a, b
+        self.side_streets: list[tuple[int, float, float]] = []  # side, s from, s to (its width along the road)
         self.parked_on_road: list[float] = []  # s of cars parked on the road (left edge)
         self._tiles: dict = {}
         self._driveways(streams)
@@ -456,7 +469,40 @@ class World:
                     drv[k] = np.maximum(drv[k], np.clip(np.minimum(s - a, b - s) / 0.5 + 0.5, 0, 1))
                 self.lots.append((k, pos, pos + lot, a, b))
                 pos += lot
+        if self.cfg.side_streets_per_km > 0:
+            self._side_streets(streams("side_streets"), drv)
         self.side[SI["drv"]] = drv.reshape(-1)
+
+    def _side_streets(self, rng, drv):
+        """Crossing side streets: 6-9 m wide, running 40-80 m away from the road, flush with it
+        (no curb, bank or ditch), paved like the road itself (``mat`` 0 on a flush lot), the
+        trees and forest cleared; with ``crossroads_prob`` one on the other side too."""
+        s = self.st
+        gap = 1000.0 / self.cfg.side_streets_per_km
+        pos = 60.0 + rng.exponential(gap)
+        while pos < self.length - 40.0:
+            w = rng.uniform(6.0, 9.0)
+            sides = [int(rng.integers(2))]
+            if rng.random() < self.cfg.crossroads_prob:
+                sides.append(1 - sides[0])
+            depth = rng.uniform(40.0, 80.0)
+            for k in sides:
+                a, b = pos, pos + w
+                drv[k] = np.maximum(drv[k], np.clip(np.minimum(s - a, b - s) / 0.5 + 0.5, 0, 1))
+                rows = (s >= a - 1.0) & (s <= b + 1.0)
+                idx = k * self.nt + np.nonzero(rows)[0]
+                self.side[SI["flush"], idx] = 1.0
+                self.side[SI["mat"], idx] = 0.0  # paved like the road
+                self.side[SI["ddep"], idx] = depth
+                clear = (s >= a - 8.0) & (s <= b + 8.0)
+                cidx = k * self.nt + np.nonzero(clear)[0]
+                self.side[SI["etree"], cidx] = np.maximum(self.side[SI["etree"], cidx], depth + 40.0)
+                self.side_streets.append((k, a, b))
+            pos += w + 30.0 + rng.exponential(gap)
+
+    def in_side_street(self, s: float, side: int, margin: float = 2.0) -> bool:
+        """Whether arc length ``s`` on ``side`` lies within ``margin`` m of a side street's mouth."""
+        return any(k == side and a - margin <= s <= b + margin for k, a, b in self.side_streets)
 
     def _flush_lot(self, k, pos, lot, rng):
         """A lot flush with the road (curb, bank, ditch and yard rise cut): 6-18 m along the road,
@@ -691,6 +737,9 @@ class World:
             out[i] = (base * 0.7 + GRAVEL * 0.3) * (1.0 + streak + grain)
             _, sp = self._gather(s[i], d[i])
             mat = sp[SI["mat"]].astype(np.int64)
+            street = (mat == 0) & (sp[SI["flush"]] > 0.5)
+            if street.any():  # side streets: the road's own surface (snow, slush, grit, streaks)
+                out[i[street]] = (base * (1.0 + streak + grain))[street]
             lot = (mat > 0) & (sp[SI["flush"]] > 0.5)
             if lot.any():  # flush lots: their own material, grain, no tyre tracks
                 j = i[lot]
