@@ -83,7 +83,8 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
     if svc:
         lat = svc["latency"]
         d = lat["direct_session_run"]
-        for k in ("segment_raw", "segment_shm", "segment_png", "bare_grpc_raw"):
+        for k in ("segment_raw", "segment_shm", "segment_png", "bare_grpc_raw", "segment_raw_unix",
+                  "segment_shm_unix"):
             if k not in lat:
                 continue
             v = lat[k]

@@ -13,7 +13,9 @@ direct, one of each served kind, repeated) so that a loaded machine weighs on al
 
 * latency, p50 / p99 ms: direct ``session.run``; Segment with a raw RGB8 image in and a raw
   mask out; Segment through shared memory (image, mask: ``SegmentClient.shared_memory``);
-  Segment with PNG in and PNG out (what ``roadtrace client segment`` sends);
+  Segment with PNG in and PNG out (what ``roadtrace client segment`` sends); raw and shared
+  memory again over the server's Unix domain socket (``--unix-socket``); and the same raw call
+  to ``bench.bare_server`` (grpcio + protobuf + session.run and nothing else: the floor);
 * the issue's targets: raw overhead p50 (ms over ``session.run``), shared-memory overhead,
   PNG ratio, the demo's LRASPP-MobileNetV3 model served vs its ``session.run`` (exported here
   with random weights when torch is installed, or ``--lraspp FILE``), and the throughput of
@@ -75,14 +77,14 @@ def _timed(fn, n: int, warmup: int = 10) -> list[float]:
     return out
 
 
-def _start_server(model: Path, threads: int, workers: int, bare: bool = False):
+def _start_server(model: Path, threads: int, workers: int, bare: bool = False, extra: tuple = ()):
     """``roadtrace serve segment`` in a child process, or (``bare``) ``bench.bare_server``: the
     least a gRPC server can do for the same call, the floor roadtrace's server is measured on."""
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     cmd = (["-m", "bench.bare_server", str(model)] if bare else
            ["-m", "roadtrace.cli", "serve", "segment", "--model", str(model), "--port", "0", "--grace", "2"])
     proc = subprocess.Popen(
-        [sys.executable, *cmd, "--threads", str(threads), "--workers", str(workers)],
+        [sys.executable, *cmd, "--threads", str(threads), "--workers", str(workers), *extra],
         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     line = proc.stdout.readline()
@@ -263,11 +265,13 @@ def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, m
     h, w = int(props["roadtrace.input_height"]), int(props["roadtrace.input_width"])
     img = _image(h, w)
     png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes()
-    proc, target = _start_server(model, threads, workers=9)
+    sock = Path(tmp.name) / "segment.sock"
+    proc, target = _start_server(model, threads, workers=9, extra=("--unix-socket", str(sock)))
     bare_proc, bare_target = _start_server(model, threads, workers=9, bare=True)
     try:
         with SegmentClient(target, timeout=30) as c, c.shared_memory(h, w) as shm, \
-                SegmentClient(bare_target, timeout=30) as bare:
+                SegmentClient(bare_target, timeout=30) as bare, SegmentClient(f"unix:{sock}", timeout=30) as uc, \
+                uc.shared_memory(h, w) as ushm:
             direct_mask = sess.run(["mask"], {"image": img[None]})[0][0] != 0
             if not np.array_equal(c.segment(img, raw_mask=True).mask, direct_mask):
                 raise RuntimeError("the service's mask differs from the direct run")
@@ -284,12 +288,19 @@ def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, m
                 c.stub.Segment(shm.request, timeout=30)
                 return shm.mask.copy()
 
+            def via_shm_unix():
+                ushm.image[...] = img
+                uc.stub.Segment(ushm.request, timeout=30)
+                return ushm.mask.copy()
+
             lat = _interleaved({
                 "direct_session_run": lambda: sess.run(["probability", "mask"], feed),
                 "segment_raw": lambda: c.stub.Segment(raw_req, timeout=30),
                 "segment_shm": via_shm,
                 "segment_png": lambda: c.stub.Segment(png_req, timeout=30),
                 "bare_grpc_raw": lambda: bare.stub.Segment(raw_req, timeout=30),
+                "segment_raw_unix": lambda: uc.stub.Segment(raw_req, timeout=30),
+                "segment_shm_unix": via_shm_unix,
             }, latency_n)
             server_side = {"segment_raw": _server_overhead(target, lambda: c.stub.Segment(raw_req, timeout=30)),
                            "segment_shm": _server_overhead(target, via_shm),
@@ -308,12 +319,14 @@ def run(model: Path | None, threads: int, latency_n: int, throughput_s: float, m
     summary = {k: {"p50_ms": _pct(v, 50), "p99_ms": _pct(v, 99), "min_ms": min(v), "n": len(v)}
                for k, v in lat.items()}
     d50, d99 = summary["direct_session_run"]["p50_ms"], summary["direct_session_run"]["p99_ms"]
-    for k in ("segment_raw", "segment_shm", "segment_png", "bare_grpc_raw"):
+    for k in ("segment_raw", "segment_shm", "segment_png", "bare_grpc_raw", "segment_raw_unix", "segment_shm_unix"):
         summary[k]["ratio_p50"] = summary[k]["p50_ms"] / d50
         summary[k]["ratio_p99"] = summary[k]["p99_ms"] / d99
     targets = {
         "raw_overhead_p50_ms": (summary["segment_raw"]["p50_ms"] - d50, "<= 2 ms"),
         "shm_overhead_p50_ms": (summary["segment_shm"]["p50_ms"] - d50, "<= 1 ms"),
+        "raw_unix_overhead_p50_ms": (summary["segment_raw_unix"]["p50_ms"] - d50, "<= 2 ms"),
+        "shm_unix_overhead_p50_ms": (summary["segment_shm_unix"]["p50_ms"] - d50, "<= 1 ms"),
         # best of n: what the path costs when no other process takes the cores in between
         "raw_overhead_min_ms": (summary["segment_raw"]["min_ms"] - summary["direct_session_run"]["min_ms"], "<= 2 ms"),
         "shm_overhead_min_ms": (summary["segment_shm"]["min_ms"] - summary["direct_session_run"]["min_ms"], "<= 1 ms"),

@@ -51,6 +51,8 @@ def _common(p: argparse.ArgumentParser, kind: str) -> None:
     p.add_argument("--host", default=d.host, help=f"bind address (default {d.host})")
     p.add_argument("--port", type=int, default=DEFAULT_PORTS[kind],
                    help=f"port (default {DEFAULT_PORTS[kind]}; 0 = an ephemeral port, printed on start)")
+    p.add_argument("--unix-socket", default=None, metavar="PATH",
+                   help="also listen on this Unix domain socket (clients on this host connect to unix:PATH)")
     p.add_argument("--workers", type=int, default=d.workers, help="gRPC worker threads")
     p.add_argument("--max-message-mb", type=float, default=d.max_message_bytes / 2**20,
                    help="largest message sent or received, MiB")
@@ -111,7 +113,7 @@ def config_from_args(args: argparse.Namespace) -> ServiceConfig:
         tls_cert=args.tls_cert, tls_key=args.tls_key,
         reflection=not args.no_reflection, max_streams=g("max_streams"),
         stream_idle_s=g("stream_idle_s", ServiceConfig().stream_idle_s), metrics_port=g("metrics_port"),
-        log_json=bool(g("log_json", False)),
+        log_json=bool(g("log_json", False)), unix_socket=g("unix_socket"),
     )
     if args.service == "segment":
         kw.update(model=args.model, providers=tuple(args.providers), threads=args.threads,
@@ -172,6 +174,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     scheme = "TLS" if cfg.tls else "plaintext"
     metrics = f"; metrics on port {running.metrics_port}" if running.metrics_port is not None else ""
-    print(f"roadtrace serve {plain.service}: listening on {running.address} ({scheme}; "
+    uds = f" and unix:{running.unix_socket}" if running.unix_socket else ""
+    print(f"roadtrace serve {plain.service}: listening on {running.address}{uds} ({scheme}; "
           f"{', '.join(running.services)}{metrics})", flush=True)
     return serve_until_signal(running, cfg.grace_s)

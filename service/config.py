@@ -58,6 +58,7 @@ class ServiceConfig:
     # --- network -------------------------------------------------------------------------
     host: str = "127.0.0.1"  # bind address; 0.0.0.0 / :: only when asked for
     port: int = 50051  # 0 = an ephemeral port (the server reports which)
+    unix_socket: str | None = None  # also listen on this Unix domain socket (clients on this host: unix:PATH)
     workers: int = 8  # gRPC worker threads (a stream holds one for its duration)
     max_streams: int | None = None  # open streams at once (None: workers // 2); always < workers,
     #   so unary calls and health keep a thread whatever the streams do
@@ -167,7 +168,7 @@ def _validate(cfg: ServiceConfig) -> None:
     for name in ("reflection", "kserve", "crf", "log_json"):
         if not isinstance(getattr(cfg, name), bool):
             raise ConfigError(f"{name}: expected true/false, got {getattr(cfg, name)!r}")
-    for name in ("tls_cert", "tls_key", "model", "params", "features", "ray_address"):
+    for name in ("tls_cert", "tls_key", "model", "params", "features", "ray_address", "unix_socket"):
         _opt_str(cfg, name)
     if (cfg.tls_cert is None) != (cfg.tls_key is None):
         missing = "tls_key" if cfg.tls_key is None else "tls_cert"

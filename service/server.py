@@ -37,6 +37,7 @@ class Running:
         self.limiters: list = []
         self.metrics = None
         self.metrics_port: int | None = None
+        self.unix_socket: Path | None = None  # the socket file this server made (removed on stop)
 
     @property
     def address(self) -> str:
@@ -74,6 +75,7 @@ class Running:
             lim.close()
         if self.metrics is not None:
             self.metrics.close()
+        _remove_socket(self.unix_socket)
         self._stopped.set()
 
     def wait(self, timeout: float | None = None) -> bool:
@@ -191,6 +193,40 @@ def _read(path: str, field: str) -> bytes:
         raise ConfigError(f"{field}: cannot read {path} ({e.strerror})") from None
 
 
+def _unix_socket(path: str) -> Path:
+    """The socket path to bind: refused when something other than a stale socket is there (a
+    file is never overwritten) or when another server answers on it."""
+    import socket
+    import stat
+
+    p = Path(path)
+    if not p.parent.is_dir():
+        raise ConfigError(f"unix_socket: no such directory {p.parent}")
+    try:
+        mode = p.lstat().st_mode
+    except FileNotFoundError:
+        return p
+    if not stat.S_ISSOCK(mode):
+        raise ConfigError(f"unix_socket: {p} exists and is not a socket (not replaced)")
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        probe.connect(str(p))
+    except OSError:
+        p.unlink()  # a stale socket of a server that is gone
+        return p
+    finally:
+        probe.close()
+    raise ConfigError(f"unix_socket: {p} is in use by another server")
+
+
+def _remove_socket(path: Path | None) -> None:
+    if path is not None:
+        try:
+            path.unlink()
+        except FileNotFoundError:
+            pass
+
+
 def _join(host: str, port: int) -> str:
     return f"[{host}]:{port}" if ":" in host and not host.startswith("[") else f"{host}:{port}"
 
@@ -267,8 +303,15 @@ def start(config: ServiceConfig, register: list[Callable[[grpc.Server, threading
         raise ConfigError(f"port: cannot bind {address} ({e})") from None
     if port == 0:
         raise ConfigError(f"port: cannot bind {address}")
+    sock = None
+    if config.unix_socket:
+        sock = _unix_socket(config.unix_socket)
+        uds = f"unix:{sock}"
+        if not (server.add_secure_port(uds, creds) if creds else server.add_insecure_port(uds)):
+            raise ConfigError(f"unix_socket: cannot bind {sock}")
     server.start()
     running = Running(server, port, config, hs, served, servicers, stopping)
+    running.unix_socket = sock
     running.limiters.append(limiter)
     running.metrics = metrics
     if metrics is not None:
@@ -278,7 +321,8 @@ def start(config: ServiceConfig, register: list[Callable[[grpc.Server, threading
             server.stop(0)
             raise ConfigError(f"metrics_port: cannot bind {config.host}:{config.metrics_port} ({e.strerror})") from None
         log.info("Prometheus metrics on http://%s/metrics", _join(config.host, running.metrics_port))
-    log.info("serving %s on %s (%s)", ", ".join(names), running.address, "TLS" if creds else "plaintext")
+    log.info("serving %s on %s%s (%s)", ", ".join(names), running.address,
+             f" and unix:{sock}" if sock else "", "TLS" if creds else "plaintext")
     if not is_loopback(config.host) and not creds and not config.token:
         log.warning("%s is reachable from other hosts with neither TLS nor a token: anyone who can "
                     "reach it can call it (set --tls-cert/--tls-key and --token-file)", running.address)

@@ -113,13 +113,15 @@ def test_config_file_sets_every_setting_and_flags_win(tmp_path, model_path):
     cfg_file = tmp_path / "server.yaml"
     cfg_file.write_text(f"workers: 6\nport: 6000\nmax_image_pixels: 1000000\nkserve: false\n"
                         f"metrics_port: 9100\nlog_json: true\nstream_idle_s: 5\ntoken_file: {tok}\n"
-                        f"providers: [CPUExecutionProvider]\n")
+                        f"providers: [CPUExecutionProvider]\nunix_socket: {tmp_path / 's.sock'}\n")
     cfg = config_from_args(_args(["segment", "--model", str(model_path), "--config", str(cfg_file)]))
     assert (cfg.workers, cfg.port, cfg.max_image_pixels, cfg.kserve, cfg.metrics_port, cfg.log_json,
             cfg.stream_idle_s, cfg.token) == (6, 6000, 1_000_000, False, 9100, True, 5, "tok-from-file")
+    assert cfg.unix_socket == str(tmp_path / "s.sock")
     cfg = config_from_args(_args(["segment", "--model", str(model_path), "--config", str(cfg_file),
-                                  "--workers", "8", "--port", "0"]))
+                                  "--workers", "8", "--port", "0", "--unix-socket", str(tmp_path / "t.sock")]))
     assert (cfg.workers, cfg.port, cfg.max_image_pixels) == (8, 0, 1_000_000)  # flags win, the rest stays
+    assert cfg.unix_socket == str(tmp_path / "t.sock")
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"wokers": 3}))
     with pytest.raises(ConfigError, match="config.wokers: unknown setting"):
@@ -152,3 +154,41 @@ def test_json_logs_one_object_per_line():
     a, b = (json.loads(line) for line in lines)
     assert a["message"] == "serving x" and a["level"] == "INFO" and a["logger"] == "roadtrace.service.server"
     assert b["level"] == "ERROR" and "ValueError: bad" in b["exception"] and a["time"].endswith("Z")
+
+
+def test_unix_socket_serves_local_clients_with_shared_memory_and_keeps_files(segmenter, tmp_path):
+    """--unix-socket: the same services on a Unix domain socket (a client on this host, no TCP
+    stack); shared memory registers over it (a local peer); a file in the way is never replaced,
+    a socket another server answers on is refused, a stale one is reused; stop removes it."""
+    import numpy as np
+
+    path = tmp_path / "seg.sock"
+    running = serve_segment(ServiceConfig(port=0, unix_socket=str(path)), model=segmenter)
+    try:
+        assert running.unix_socket == path and path.is_socket()
+        want = segmenter.segment([image(0)], probability=False)[1][0]
+        with SegmentClient(f"unix:{path}", timeout=10) as c:
+            assert np.array_equal(c.segment(image(0), raw_mask=True).mask, want)
+            with c.shared_memory(*image(0).shape[:2]) as shm:
+                assert np.array_equal(shm.segment(image(0)).mask, want)
+        with pytest.raises(ConfigError, match="unix_socket: .* in use"):
+            serve_segment(ServiceConfig(port=0, unix_socket=str(path)), model=segmenter)
+    finally:
+        running.stop(grace=0)
+    assert not path.exists()
+    # a stale socket (its server gone) is reused
+    import socket
+
+    stale = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    stale.bind(str(path))
+    stale.close()
+    again = serve_segment(ServiceConfig(port=0, unix_socket=str(path)), model=segmenter)
+    again.stop(grace=0)
+    # a regular file is never replaced
+    keep = tmp_path / "notes.txt"
+    keep.write_text("mine")
+    with pytest.raises(ConfigError, match="unix_socket: .*not a socket"):
+        serve_segment(ServiceConfig(port=0, unix_socket=str(keep)), model=segmenter)
+    assert keep.read_text() == "mine"
+    with pytest.raises(ConfigError, match="unix_socket: no such directory"):
+        serve_segment(ServiceConfig(port=0, unix_socket=str(tmp_path / "no" / "s.sock")), model=segmenter)
