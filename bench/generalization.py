@@ -64,8 +64,9 @@ def iou(c) -> float:
 
 
 def add(acc: dict, rows: dict) -> None:
-    for row, v in rows.items():
-        a = acc.setdefault(row, [0, 0, 0])
+    """Sum run_ablation's per-row counts into ``acc``, keyed by the paper's row names (C+H+G+CRF)."""
+    for key, v in rows.items():
+        a = acc.setdefault(v.get("label", key), [0, 0, 0])
         a[0] += v["tp"]; a[1] += v["fp"]; a[2] += v["fn"]
 
 
@@ -146,7 +147,7 @@ def main(argv=None) -> int:
                     res = run_ablation(seq, cfg, backbone=backbone, progress=False)
                     add(counts.setdefault(cand, {}).setdefault(fam, {}).setdefault(split, {}), res["rows"])
                 print(f"[{time.time() - t0:6.0f} s] {fam} seed {seed} ({split}) done", file=sys.stderr, flush=True)
-    rows = [r[0] for r in ROWS]
+    rows = [r.label for r in ROWS]
     lines = [f"generalization: families {', '.join(fams)}; tune seeds {tune}, report seeds {report}; "
              f"{a.frames} frames each at {a.width}x{a.height}; IoU x 100 of TP/FP/FN summed per family"]
     for cand in (cands if a.all_candidates else cands[:1]):

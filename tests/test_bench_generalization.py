@@ -31,3 +31,16 @@ def test_leave_one_family_out_picks_on_the_other_families_only():
 def test_iou_of_summed_counts():
     assert iou([3, 1, 1]) == 0.6
     assert math.isnan(iou([0, 0, 0]))
+
+
+def test_ablation_rows_are_summed_under_the_paper_names_the_tables_use():
+    """run_ablation keys rows by what they run (camera+height+gradient+crf); the protocol's
+    tables, pairings and leave-one-out criterion use the paper's names (C+H+G+CRF)."""
+    from bench.generalization import PAIRINGS, add
+    from roadtrace.labeler.ablation import ROWS
+
+    acc = {}
+    for _ in range(2):
+        add(acc, {r.key: {"tp": 3, "fp": 1, "fn": 2, "label": r.label} for r in ROWS})
+    assert set(acc) == {r.label for r in ROWS} and acc["C+H+G+CRF"] == [6, 2, 4]
+    assert all(cam in acc and lid in acc for cam, lid in PAIRINGS)
