@@ -1,7 +1,9 @@
 """Measure the two beyond-the-paper options on sequences with ground truth.
 
     python -m bench.bench_beyond SEQ_DIR [SEQ_DIR ...] [--k 0,2,5,10] [--components C,H,G]
-        [--crf] [--segment] [--frames N] [--pose-noise M] [--yaw-noise DEG] [--json FILE]
+        [--crf] [--segment] [--accumulate-with-segment] [--frames N] [--pose-noise M]
+        [--yaw-noise DEG] [--json FILE] [--table]
+    python -m bench.bench_beyond --show FILE   # the tables of a result written by --json
 
 Accumulation (``accumulate_frames`` = each k): per k, summed over frames with ground truth,
 * ``beyond``: ground-truth road where today's lidar label (k = 0) is unknown, the region
@@ -11,6 +13,7 @@ Accumulation (``accumulate_frames`` = each k): per k, summed over frames with gr
 * ``accumulate_ms``: the time per frame accumulation added (the Autolabeler's own timing),
   beside ``lidar_steps_ms``, the same frames' own steps 1-10 in the same run (the ratio is
   what survives a loaded machine; frames with fewer than k frames after them left out).
+``--accumulate-with-segment`` runs this measure with ``second_segment`` on (both options).
 
 Second segment (``--segment``: off and on): GT road components that the trajectory mask does
 not touch are the *other segment* (an oncoming carriageway past a median); its recall, the
@@ -172,21 +175,73 @@ def run_segment(seqs, components, crf, frames) -> dict:
     return out
 
 
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def tables(result: dict) -> str:
+    """The README's tables of a result (x 100): per sequence, beyond reach (final mask and
+    lidar label: recall / precision) and frame IoU per k, accumulation's ms beside the k = 0
+    steps 1-10; second segment off -> on."""
+    lines = []
+    acc = result.get("accumulation") or {}
+    if acc:
+        ks = list(next(iter(acc.values())).keys())
+        head = ["sequence".ljust(14)] + [f"mask k={k}".ljust(13) for k in ks] + [
+            f"lidar k={k}".ljust(13) for k in ks[1:]] + [f"IoU k={k}".ljust(9) for k in ks] + [
+            f"ms k={k}".ljust(8) for k in ks[1:]] + [f"steps k={ks[0]}"]
+        lines += ["beyond reach: REC / PRE; frame IoU; accumulate ms (steps 1-10 ms at the first k)",
+                  "  ".join(head)]
+        for name, r in acc.items():
+            row = [name.ljust(14)]
+            row += [f"{_pct(r[k]['beyond_mask']['recall'])} / {_pct(r[k]['beyond_mask']['precision'])}".ljust(13)
+                    for k in ks]
+            row += [f"{_pct(r[k]['beyond_lidar']['recall'])} / {_pct(r[k]['beyond_lidar']['precision'])}".ljust(13)
+                    for k in ks[1:]]
+            row += [f"{100 * r[k]['frame']['iou']:.2f}".ljust(9) for k in ks]
+            row += [f"{r[k]['accumulate_ms']:.1f}".ljust(8) for k in ks[1:]]
+            row += [f"{r[ks[0]]['lidar_steps_ms']:.1f}"]
+            lines.append("  ".join(row))
+    seg = result.get("second_segment") or {}
+    if seg:
+        lines += ["second segment off -> on: other carriageway recall (its px); median false road (its px); "
+                  "false road px; frame IoU"]
+        for name, r in seg.items():
+            o, n = r["off"], r["on"]
+            other = (f"{_pct(o['other_segment_recall'])} -> {_pct(n['other_segment_recall'])} "
+                     f"({o['other_segment_pixels']})") if o["other_segment_pixels"] else "-"
+            med = (f"{_pct(o['median_false_road'])} -> {_pct(n['median_false_road'])} "
+                   f"({o['median_pixels']})") if o["median_pixels"] else "-"
+            lines.append("  ".join([name.ljust(14), other.ljust(24), med.ljust(22),
+                                    f"{o['false_road_pixels']} -> {n['false_road_pixels']}".ljust(18),
+                                    f"{100 * o['frame']['iou']:.2f} -> {100 * n['frame']['iou']:.2f}"]))
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     from roadtrace.labeler.layouts import open_sequence
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("seqs", nargs="+", help="sequence directories (with ground truth)")
+    p.add_argument("seqs", nargs="*", help="sequence directories (with ground truth)")
     p.add_argument("--k", default="0,2,5,10", help="accumulate_frames values, the first is the baseline")
     p.add_argument("--components", default="height,gradient")
     p.add_argument("--crf", action="store_true", help="refine with the CRF (default: l > 0.5)")
     p.add_argument("--segment", action="store_true", help="measure the second-segment option (off/on)")
     p.add_argument("--no-accumulate", action="store_true", help="skip the accumulation measure")
+    p.add_argument("--accumulate-with-segment", action="store_true",
+                   help="the accumulation measure with second_segment on (both options together)")
     p.add_argument("--frames", type=int, default=0, help="at most this many frames per sequence")
     p.add_argument("--pose-noise", type=float, default=0.0, help="m, per axis, native layout only")
     p.add_argument("--yaw-noise", type=float, default=0.0, help="degrees, native layout only")
     p.add_argument("--json", help="write the results here")
+    p.add_argument("--table", action="store_true", help="print the README's tables, not the JSON")
+    p.add_argument("--show", metavar="JSON", help="print the tables of a result written by --json; no run")
     a = p.parse_args(argv)
+    if a.show:
+        print(tables(json.loads(Path(a.show).read_text())))
+        return 0
+    if not a.seqs:
+        p.error("seqs: at least one sequence directory (or --show JSON)")
     ks = [int(x) for x in a.k.split(",") if x.strip()]
     comps = tuple(x.strip() for x in a.components.split(",") if x.strip())
     seqs = []
@@ -195,15 +250,17 @@ def main(argv=None) -> int:
         if a.pose_noise or a.yaw_noise:
             seq = noisy_sequence(seq, Path(d), a.pose_noise, a.yaw_noise)
         seqs.append((Path(d).name, seq))
-    result = {"components": comps, "crf": a.crf, "pose_noise_m": a.pose_noise, "yaw_noise_deg": a.yaw_noise}
+    result = {"components": comps, "crf": a.crf, "pose_noise_m": a.pose_noise, "yaw_noise_deg": a.yaw_noise,
+              "accumulate_with_segment": a.accumulate_with_segment}
     if not a.no_accumulate:
-        result["accumulation"] = run_accumulation(seqs, ks, comps, a.crf, a.frames)
+        result["accumulation"] = run_accumulation(seqs, ks, comps, a.crf, a.frames,
+                                                    segment=a.accumulate_with_segment)
     if a.segment:
         result["second_segment"] = run_segment(seqs, comps, a.crf, a.frames)
     text = json.dumps(result, indent=1)
     if a.json:
         Path(a.json).write_text(text)
-    print(text)
+    print(tables(result) if a.table else text)
     return 0
 
 
