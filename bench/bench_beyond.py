@@ -18,8 +18,9 @@ Accumulation (``accumulate_frames`` = each k): per k, summed over frames with gr
 Second segment (``--segment``: off and on): GT road components that the trajectory mask does
 not touch are the *other segment* (an oncoming carriageway past a median); its recall, the
 *median* (non-road pixels between the ego and the other segment, row by row) and the false
-road there, plus the whole frame's scores.  On scenes without a median this shows only what
-the option costs (false road it adds).
+road there, plus the whole frame's scores; the other segment's recall also of the lidar pixel
+label (l > 0.5) and of the fused label (> 0.5), to see where it is lost before the mask.  On
+scenes without a median this shows only what the option costs (false road it adds).
 
 ``--pose-noise`` / ``--yaw-noise``: Gaussian noise (m per axis, degrees) added to every
 GNSS/INS sample of a native sequence (seeded), to see what pose error does.
@@ -149,7 +150,7 @@ def run_segment(seqs, components, crf, frames) -> dict:
         res = {}
         for on in (False, True):
             lab = Autolabeler(seq.config.replace(second_segment=on), components=components, crf=crf)
-            c = dict(otp=0, ofn=0, mfp=0, mpx=0, tp=0, fp=0, fn=0)
+            c = dict(otp=0, ofn=0, olid=0, osoft=0, mfp=0, mpx=0, tp=0, fp=0, fn=0)
             for i in range(n):
                 frame = lab.frame_at(seq, i)
                 fl = lab.label_at(seq, i, frame)
@@ -159,11 +160,16 @@ def run_segment(seqs, components, crf, frames) -> dict:
                 other, median = other_segment(gt, fl.trajectory.mask)
                 m = fl.mask
                 c["otp"] += int((m & other).sum()); c["ofn"] += int((~m & other).sum())
+                if fl.lidar is not None:  # where the other segment is lost: lidar label, fusion or CRF
+                    c["olid"] += int((np.nan_to_num(fl.lidar[other], nan=0.0) > 0.5).sum())
+                c["osoft"] += int((fl.soft[other] > 0.5).sum())
                 c["mfp"] += int((m & median).sum()); c["mpx"] += int(median.sum())
                 c["tp"] += int((m & gt).sum()); c["fp"] += int((m & ~gt).sum()); c["fn"] += int((~m & gt).sum())
             res["on" if on else "off"] = {
                 "other_segment_recall": round(c["otp"] / max(1, c["otp"] + c["ofn"]), 4),
                 "other_segment_pixels": c["otp"] + c["ofn"],
+                "other_segment_lidar_recall": round(c["olid"] / max(1, c["otp"] + c["ofn"]), 4),
+                "other_segment_fused_recall": round(c["osoft"] / max(1, c["otp"] + c["ofn"]), 4),
                 "median_false_road": round(c["mfp"] / max(1, c["mpx"]), 4),
                 "median_pixels": c["mpx"],
                 "false_road_pixels": c["fp"],
@@ -204,17 +210,22 @@ def tables(result: dict) -> str:
             lines.append("  ".join(row))
     seg = result.get("second_segment") or {}
     if seg:
-        lines += ["second segment off -> on: other carriageway recall (its px); median false road (its px); "
-                  "false road px; frame IoU"]
+        lines += ["second segment off -> on: other carriageway recall (its px) [with it on: of the lidar label, "
+                  "of the fused label]; median false road (its px); false road px; frame IoU"]
+        rows = []
         for name, r in seg.items():
             o, n = r["off"], r["on"]
             other = (f"{_pct(o['other_segment_recall'])} -> {_pct(n['other_segment_recall'])} "
                      f"({o['other_segment_pixels']})") if o["other_segment_pixels"] else "-"
+            if "other_segment_lidar_recall" in n and o["other_segment_pixels"]:  # with the option on
+                other += (f" [lidar {_pct(n['other_segment_lidar_recall'])}, "
+                          f"fused {_pct(n['other_segment_fused_recall'])}]")
             med = (f"{_pct(o['median_false_road'])} -> {_pct(n['median_false_road'])} "
                    f"({o['median_pixels']})") if o["median_pixels"] else "-"
-            lines.append("  ".join([name.ljust(14), other.ljust(24), med.ljust(22),
-                                    f"{o['false_road_pixels']} -> {n['false_road_pixels']}".ljust(18),
-                                    f"{100 * o['frame']['iou']:.2f} -> {100 * n['frame']['iou']:.2f}"]))
+            rows.append([name, other, med, f"{o['false_road_pixels']} -> {n['false_road_pixels']}",
+                         f"{100 * o['frame']['iou']:.2f} -> {100 * n['frame']['iou']:.2f}"])
+        width = [max(len(r[c]) for r in rows) for c in range(4)]
+        lines += ["  ".join([r[c].ljust(max(width[c], 14)) for c in range(4)] + [r[4]]) for r in rows]
     return "\n".join(lines)
 
 
