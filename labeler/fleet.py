@@ -304,10 +304,11 @@ class LabelWorker:
         carried within the call, never between calls); per frame (mask, soft) or its error."""
         spec = RunSpec(source="", seq=None, overrides={}, components=tuple(components), crf=crf)
         labeler = self._make(spec)(config)
+        k = int(getattr(config, "accumulate_frames", 0) or 0)
         out = []
-        for f in frames:
+        for i, f in enumerate(frames):
             try:
-                r = labeler.label(f)
+                r = labeler.label(f, future=frames[i + 1:i + 1 + k]) if k else labeler.label(f)
                 out.append((np.asarray(r.mask), np.asarray(r.soft)))
             except Exception as e:  # the servicer reports it as that frame's failure
                 out.append(e)

@@ -263,12 +263,18 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
         except FrameError as e:
             raise _retag(e, p) from None
 
-    def _label(self, session, call: _Call, msg, i: int, context):
+    def _label(self, session, call: _Call, msg, i: int, context, frames=None):
+        """Frame ``i``'s result.  ``frames``: a _Frames of the call's decoded frames (decoded
+        once, the frames after ``i`` its future when the call accumulates)."""
         t0 = time.perf_counter()
         res = pb.FrameResult(name=msg.name, index=i)
         decoded = getattr(session, "frame_of", None)  # a session that decoded the call already
+        future = None
         try:
-            frame = decoded(i) if decoded is not None else self._frame(call, msg, i)
+            if frames is not None:
+                frame, future = frames.get(i), frames.future(i)
+            else:
+                frame = decoded(i) if decoded is not None else self._frame(call, msg, i)
         except InputError as e:
             res.status = (pb.FRAME_STATUS_RESOURCE_EXHAUSTED if isinstance(e, TooLarge)
                           else pb.FRAME_STATUS_INVALID_ARGUMENT)
@@ -277,7 +283,10 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
             return res
         check_deadline(context, f"labelling frames[{i}]")
         try:
-            mask, soft = session.label(frame, f"frames[{i}]")
+            if future is None:
+                mask, soft = session.label(frame, f"frames[{i}]")
+            else:
+                mask, soft = session.label(frame, f"frames[{i}]", future=future)
             if mask.shape != image_shape(frame) or soft.shape != image_shape(frame):
                 raise PipelineFailed(f"RuntimeError: pipeline returned mask {mask.shape} / soft {soft.shape} "
                                      f"for an image of {image_shape(frame)}")
@@ -314,10 +323,13 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
                 batch = contextlib.nullcontext(self.ray.replay(self, call, request.frames))
             else:
                 batch = self._session(call.cfg, context)
+            k = call.cfg.accumulate_frames
             with batch as session:
+                on_ray = hasattr(session, "frame_of")  # Ray labels the call, futures included, itself
+                frames = _Frames(self, call, k, dict(enumerate(request.frames))) if k and not on_ray else None
                 for i, msg in enumerate(request.frames):
                     check_deadline(context, f"frames[{i}]")
-                    out.results.append(self._label(session, call, msg, i, context))
+                    out.results.append(self._label(session, call, msg, i, context, frames))
             return out
 
     def AutolabelStream(self, request_iterator, context):
@@ -335,14 +347,66 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
                 call = self._call(h.calibration, h.poses, h.params, h.options, h.HasField)
             except InputError as e:
                 abort_input(context, e, "header.")
+            k = call.cfg.accumulate_frames
             with self._session(call.cfg, context) as session:
+                # accumulating: frame i is answered once the k frames after it have arrived
+                # (or the stream ended), so each label sees its future, as in a recorded run
+                pending = _Frames(self, call, k, {})
                 for i, msg in enumerate(request_iterator):
                     if not context.is_active():  # cancelled: stop pulling frames
                         return
                     if msg.WhichOneof("part") != "frame":
                         context.abort(grpc.StatusCode.INVALID_ARGUMENT,
                                       f"messages[{i + 1}]: expected a frame, got {msg.WhichOneof('part')}")
-                    yield slot.out(self._label(session, call, msg.frame, i, context))
+                    if not k:
+                        yield slot.out(self._label(session, call, msg.frame, i, context))
+                        continue
+                    pending.messages[i] = msg.frame
+                    if i - k >= 0:
+                        yield slot.out(pending.answer(session, i - k, context))
+                for j in sorted(pending.messages):  # the stream ended: the rest with what followed them
+                    if not context.is_active():
+                        return
+                    yield slot.out(pending.answer(session, j, context))
+
+
+class _Frames:
+    """A call's frame messages by index, each decoded once; ``future(i)``: the decoded frames
+    i+1..i+k that are valid (a malformed one is reported as its own frame's failure and left
+    out of the others' futures)."""
+
+    def __init__(self, servicer: "AutolabelServicer", call: _Call, k: int, messages: dict):
+        self.servicer, self.call, self.k, self.messages = servicer, call, int(k), messages
+        self._decoded: dict = {}
+
+    def get(self, i: int) -> Frame:
+        if i not in self._decoded:
+            try:
+                self._decoded[i] = self.servicer._frame(self.call, self.messages[i], i)
+            except InputError as e:
+                self._decoded[i] = e
+        f = self._decoded[i]
+        if isinstance(f, InputError):
+            raise f
+        return f
+
+    def future(self, i: int) -> list[Frame]:
+        out = []
+        for j in range(i + 1, i + 1 + self.k):
+            if j not in self.messages:
+                break
+            try:
+                out.append(self.get(j))
+            except InputError:
+                continue
+        return out
+
+    def answer(self, session, i: int, context):
+        """Frame i's result (a stream's), then its message and decoded frame are let go."""
+        res = self.servicer._label(session, self.call, self.messages[i], i, context, self)
+        del self.messages[i]
+        self._decoded.pop(i, None)
+        return res
 
 
 def image_shape(frame: Frame) -> tuple[int, int]:

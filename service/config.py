@@ -49,6 +49,7 @@ PARAM_MAXIMA: dict[str, float] = {
     "crf_scale": 1.0,
     "crop_start": 100_000,  # rows
     "crop_end": 100_000,  # rows
+    "accumulate_frames": 20,  # a stream holds this many frames back before it answers
 }
 PARAM_VECTOR_MAX_ABS = 100.0  # m, each coordinate of center_scan_loc / l_wheel_scan_loc / r_wheel_scan_loc
 

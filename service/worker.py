@@ -81,7 +81,8 @@ def _worker_main(conn, factory) -> None:
                 pipeline = factory.build(msg[1], state)
                 conn.send(("ok",))
             elif kind == "label":
-                labels = pipeline.label(msg[1])
+                future = msg[2] if len(msg) > 2 else None
+                labels = pipeline.label(msg[1]) if future is None else pipeline.label(msg[1], future=future)
                 conn.send(("ok", np.asarray(labels.mask), np.asarray(labels.soft)))
             elif kind == "end":
                 pipeline = None
@@ -172,9 +173,10 @@ class _Session:
         if reply[0] != "ok":
             raise PipelineFailed(reply[1])
 
-    def label(self, frame, what: str):
-        """(mask, soft) of a frame; FrameError / PipelineFailed for a failed frame."""
-        reply = self._ask(("label", frame), what)
+    def label(self, frame, what: str, future=None):
+        """(mask, soft) of a frame; FrameError / PipelineFailed for a failed frame.  ``future``:
+        the frames after it (accumulated lidar labels, ``accumulate_frames``)."""
+        reply = self._ask(("label", frame) if future is None else ("label", frame, list(future)), what)
         if reply[0] == "ok":
             return reply[1], reply[2]
         if reply[0] == "frame_error":
@@ -309,9 +311,9 @@ class _LocalSession:
     def __init__(self, pipeline: Any):
         self.pipeline = pipeline
 
-    def label(self, frame, what: str):
+    def label(self, frame, what: str, future=None):
         try:
-            labels = self.pipeline.label(frame)
+            labels = self.pipeline.label(frame) if future is None else self.pipeline.label(frame, future=future)
         except FrameError:
             raise
         except Exception as e:

@@ -249,13 +249,68 @@ def test_real_pipeline_matches_a_direct_run():
     cfg = LabelerConfig()
     direct = pipeline.Autolabeler(cfg, components=("height", "gradient"), crf=False)
     want = [direct.label(f) for f in frames]
+    acc_cfg = cfg.replace(accumulate_frames=1)
+    acc = pipeline.Autolabeler(acc_cfg, components=("height", "gradient"), crf=False)
+    want_acc = [acc.label(frames[0], future=frames[1:]), acc.label(frames[1], future=[])]
     running = serve_autolabel(ServiceConfig(port=0, components=("height", "gradient"), crf=False))
     try:
         with AutolabelClient(running.target, timeout=120) as c:
             got = c.label_batch(frames, params=params_of(cfg), raw=True)
             assert [r.status for r in got] == [c.pb.FRAME_STATUS_OK] * 2, [r.message for r in got]
+            # accumulating, through the worker process: the frame after each one goes with it
+            got_acc = c.label_batch(frames, params=params_of(acc_cfg), raw=True)
+            assert [r.status for r in got_acc] == [c.pb.FRAME_STATUS_OK] * 2, [r.message for r in got_acc]
     finally:
         running.stop(grace=0)
+    for w, r in zip(want_acc, got_acc):
+        np.testing.assert_allclose(codec.read_soft(r.soft), np.nan_to_num(w.soft, nan=0.0).clip(0, 1), atol=1e-6)
     for w, r in zip(want, got):
         assert np.array_equal(codec.read_mask(r.mask), w.mask)
         np.testing.assert_allclose(codec.read_soft(r.soft), np.nan_to_num(w.soft, nan=0.0).clip(0, 1), atol=1e-6)
+
+
+class FuturePipeline(FakePipeline):
+    """Records the frames after each frame that the service hands it (``accumulate_frames``)."""
+
+    def label(self, frame, future=None):
+        self.futures = getattr(self, "futures", [])
+        self.futures.append(None if future is None else [f.name for f in future])
+        return super().label(frame)
+
+
+@pytest.fixture
+def fake_future():
+    log: list[FakePipeline] = []
+    running = serve_autolabel(ServiceConfig(port=0, max_batch_frames=8, max_scan_points=1000),
+                              factory=lambda cfg: FuturePipeline(cfg, log))
+    client = AutolabelClient(running.target, timeout=30)
+    yield SimpleNamespace(running=running, client=client, log=log)
+    client.close()
+    running.stop(grace=0)
+
+
+def test_accumulation_gets_the_frames_after_each_frame_in_batches_and_streams(fake_future):
+    """accumulate_frames: k in a call's params: each frame is labelled with the (valid) frames
+    after it in the call, at most k, as in a recorded run; a stream answers frame i once frame
+    i + k has arrived; without it no future is passed (today's labels)."""
+    c, pb = fake_future.client, fake_future.client.pb
+    frames = make_frames(5)
+    names = [f.name for f in frames]
+    res = c.label_batch(frames, params={"accumulate_frames": 2})
+    assert [r.status for r in res] == [pb.FRAME_STATUS_OK] * 5
+    assert fake_future.log[-1].futures == [names[1:3], names[2:4], names[3:5], names[4:5], []]
+    streamed = list(c.label_stream(frames, params={"accumulate_frames": 2}))
+    assert [r.index for r in streamed] == list(range(5)) and [r.name for r in streamed] == names
+    assert fake_future.log[-1].futures == [names[1:3], names[2:4], names[3:5], names[4:5], []]
+    # a malformed frame fails alone and is left out of the others' futures
+    req = pb.AutolabelBatchRequest(**c._header_parts(frames[0], {"accumulate_frames": 2}, False))
+    for i, f in enumerate(frames):
+        req.frames.append(_bad(frame_message(f, pb, i), "nan") if i == 2 else frame_message(f, pb, i))
+    out = c.stub.AutolabelBatch(req, timeout=10).results
+    assert out[2].status == pb.FRAME_STATUS_INVALID_ARGUMENT and out[1].status == pb.FRAME_STATUS_OK
+    assert fake_future.log[-1].futures == [[names[1]], [names[3]], [names[4]], []]  # frames 0, 1, 3, 4
+    c.label_batch(frames[:2])
+    assert fake_future.log[-1].futures == [None, None]
+    with pytest.raises(grpc.RpcError) as err:  # a stream cannot be asked to hold back without bound
+        c.label_batch(frames[:2], params={"accumulate_frames": 1000})
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "accumulate_frames" in err.value.details()
