@@ -414,3 +414,31 @@ def test_progress_line_and_dispatch_times():
     rs = [{"pid": 1, "t_start": 0.0, "t_end": 2.0}, {"pid": 2, "t_start": 0.0, "t_end": 1.0},
           {"pid": 1, "t_start": 2.5, "t_end": 4.0}, {"pid": 2, "t_start": 1.0, "t_end": 3.0}]
     assert dispatch_times(rs) == (6.5, 0.5)  # only the gap between worker 1's two chunks
+
+
+def test_label_frames_hands_each_frame_the_frames_after_it_when_accumulating():
+    """The service's Ray path (LabelWorker.label_frames): with accumulate_frames k, frame i is
+    labelled with frames i+1..i+k of the call; without it, alone; a failing frame is its error."""
+    from types import SimpleNamespace
+
+    from roadtrace.labeler.config import LabelerConfig
+    from roadtrace.labeler.fleet import LabelWorker
+
+    seen = []
+
+    class Rec:
+        camera = None
+
+        def label(self, frame, future=None):
+            if frame == "bad":
+                raise ValueError("bad frame")
+            seen.append((frame, None if future is None else list(future)))
+            return SimpleNamespace(mask=np.zeros((2, 2), bool), soft=np.zeros((2, 2), np.float32))
+
+    w = LabelWorker(factory=lambda spec, config, bb: Rec())
+    out = w.label_frames(LabelerConfig(accumulate_frames=2), ["a", "b", "bad", "d"], ("height",))
+    assert isinstance(out[2], ValueError) and all(isinstance(o, tuple) for i, o in enumerate(out) if i != 2)
+    assert seen == [("a", ["b", "bad"]), ("b", ["bad", "d"]), ("d", [])]
+    seen.clear()
+    w.label_frames(LabelerConfig(), ["a", "b"], ("height",))
+    assert seen == [("a", None), ("b", None)]
