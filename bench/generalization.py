@@ -33,7 +33,10 @@ DEFAULT_FAMILIES = ("countryside", "suburb", "flat-shoulder", "low-shoulder", "f
 # The defaults since this protocol's first run: height_downward_tolerance 0.15 (it was None)
 # and camera_side_negatives_alone 3 (it was 0); "before" is what they were.  Every other name
 # reproduces the configuration of that name in the tables of docs/camera-tuning.md.
-BEFORE = {"height_downward_tolerance": None, "camera_side_negatives_alone": 0.0}
+# Since the gen6 run, camera_negative_margin 0.1 within 2 trajectory widths (it was None);
+# "margin-off" is the defaults just before it; candidates named before it pin it off.
+OFF = {"camera_negative_margin": None}
+BEFORE = dict(OFF, height_downward_tolerance=None, camera_side_negatives_alone=0.0)
 CANDIDATES = {
     "default": {},
     "before": dict(BEFORE),
@@ -48,12 +51,21 @@ CANDIDATES = {
                                   height_downward_tolerance=0.15),
     "both+side2+down0.15": dict(BEFORE, camera_positive_filter="both", camera_side_negatives=2.0,
                                 height_downward_tolerance=0.15),
-    "alone0": {"camera_side_negatives_alone": 0.0},
-    "alone2": {"camera_side_negatives_alone": 2.0},
-    "filter-m05": {"camera_positive_filter": "appearance", "camera_filter_margin": -0.5},
-    "filter-m05+side2": {"camera_positive_filter": "appearance", "camera_filter_margin": -0.5,
-                         "camera_side_negatives": 2.0},
-    "down0.3": {"height_downward_tolerance": 0.3},
+    "alone0": dict(OFF, camera_side_negatives_alone=0.0),
+    "alone2": dict(OFF, camera_side_negatives_alone=2.0),
+    "filter-m05": dict(OFF, camera_positive_filter="appearance", camera_filter_margin=-0.5),
+    "filter-m05+side2": dict(OFF, camera_positive_filter="appearance", camera_filter_margin=-0.5,
+                             camera_side_negatives=2.0),
+    "down0.3": dict(OFF, height_downward_tolerance=0.3),
+    # lidar negatives the camera does not learn (docs/camera-tuning.md "C+G below G")
+    "margin-off": dict(OFF),
+    "corridor1": dict(OFF, camera_negative_corridor=1.0),
+    "corridor2": dict(OFF, camera_negative_corridor=2.0),
+    "margin0": dict(camera_negative_margin=0.0, camera_negative_margin_within=0.0),
+    "margin0.25": dict(camera_negative_margin=0.25, camera_negative_margin_within=0.0),
+    "margin0-in2": dict(camera_negative_margin=0.0, camera_negative_margin_within=2.0),
+    "filter-m05+side2+margin": dict(camera_positive_filter="appearance", camera_filter_margin=-0.5,
+                                    camera_side_negatives=2.0),
 }
 PAIRINGS = (("C+H", "H"), ("C+G", "G"), ("C+H+G", "H+G"), ("C+H+G+CRF", "H+G+CRF"))
 
@@ -64,8 +76,9 @@ def iou(c) -> float:
 
 
 def add(acc: dict, rows: dict) -> None:
-    for row, v in rows.items():
-        a = acc.setdefault(row, [0, 0, 0])
+    """Sum run_ablation's per-row counts into ``acc``, keyed by the paper's row names (C+H+G+CRF)."""
+    for key, v in rows.items():
+        a = acc.setdefault(v.get("label", key), [0, 0, 0])
         a[0] += v["tp"]; a[1] += v["fp"]; a[2] += v["fn"]
 
 
@@ -146,7 +159,7 @@ def main(argv=None) -> int:
                     res = run_ablation(seq, cfg, backbone=backbone, progress=False)
                     add(counts.setdefault(cand, {}).setdefault(fam, {}).setdefault(split, {}), res["rows"])
                 print(f"[{time.time() - t0:6.0f} s] {fam} seed {seed} ({split}) done", file=sys.stderr, flush=True)
-    rows = [r[0] for r in ROWS]
+    rows = [r.label for r in ROWS]
     lines = [f"generalization: families {', '.join(fams)}; tune seeds {tune}, report seeds {report}; "
              f"{a.frames} frames each at {a.width}x{a.height}; IoU x 100 of TP/FP/FN summed per family"]
     for cand in (cands if a.all_candidates else cands[:1]):

@@ -124,6 +124,20 @@ class LabelerConfig:
     camera_filter_margin: float = 0.0
     camera_side_negatives: float = 0.0
     camera_side_negatives_alone: float = 3.0  # k for the camera taught by no lidar cue
+    # Lidar-given negatives the camera should not learn (issue 12: the G cue calls ruts, the
+    # oncoming lane's tracks and the lane ridge non-road with confidence).
+    # camera_negative_margin m (None: off): a model of the trajectory against the negatives
+    # no lidar cue gave (top rows, patches camera_side_negatives_alone widths beside it)
+    # scores every patch; lidar negatives scoring above m, i.e. that look like the driven
+    # surface, are dropped -- only within camera_negative_margin_within trajectory widths
+    # beside the trajectory, in its rows (0: everywhere).  camera_negative_corridor k > 0:
+    # every lidar negative within k widths is dropped (measured, not a default: it lost on
+    # flat and lower shoulders).  docs/camera-tuning.md "C+G below G": m = 0.1 within 2
+    # widths lifts C+G from 69.0 to 75.2 on the held-out report seeds (above G on every
+    # family) and C+H+G+CRF from 87.8 to 88.8, no family lower by more than 0.3.
+    camera_negative_margin: float | None = 0.1
+    camera_negative_margin_within: float = 2.0
+    camera_negative_corridor: float = 0.0
     # --- 12. fusion --------------------------------------------------------------------------
     fusion_mode: str = "mean"  # "mean" (paper) | "confidence" (lidar weighs |2 l - 1|)
     # --- 13. dense CRF -----------------------------------------------------------------------
@@ -184,7 +198,8 @@ _NON_NEGATIVE = {
     "accumulate_occlusion_margin", "accumulate_occlusion_pixels",
     "segment_min_barrier", "segment_max_barrier_width", "segment_min_rings",
     "segment_height_slope", "segment_max_slope", "segment_flatness",
-    "camera_side_negatives", "camera_side_negatives_alone",
+    "camera_side_negatives", "camera_side_negatives_alone", "camera_negative_corridor",
+    "camera_negative_margin_within",
 }
 # The choices of the string settings, listed once: the modules that act on them import them.
 OCCLUSION_POLICIES = ("stop", "discard")  # trajectory

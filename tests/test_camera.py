@@ -546,13 +546,21 @@ def test_discriminant_separates_what_the_prototype_cannot():
     proto = CameraLabeler(backbone=object(), config=cfg, scoring="prototype", min_feats_rule="count")
     p = proto.label_from_features(f, traj).patch_label
     assert p[far_bank].mean() > 0.9  # the paper's prototype calls the snowbanks road
-    cam = CameraLabeler(backbone=object(), config=cfg, min_feats_rule="count")
+    # without the lidar-negative margin: every near bank the lidar knows is a negative
+    cam = CameraLabeler(backbone=object(), config=cfg.replace(camera_negative_margin=None),
+                        min_feats_rule="count")
     assert cam.scoring == "discriminant" and cam.needs_lidar
     res = cam.label_from_features(f, traj, lidar=lidar)
     assert res.source == "current"
     assert res.patch_label[far_road].mean() > 0.9 and res.patch_label[far_bank].mean() < 0.1
     assert res.patch_label[:5].mean() < 0.1  # sky
     assert res.label.shape == (H, W) and np.isfinite(res.label).all()
+    # the default margin's cost on this scene: the banks differ from the road along one small
+    # direction and the sky is the only negative no lidar cue gave, so the trajectory-vs-sky
+    # model finds some near banks road-like and drops them (measured: far banks 0.11)
+    res = CameraLabeler(backbone=object(), config=cfg, min_feats_rule="count").label_from_features(
+        f, traj, lidar=lidar)
+    assert res.patch_label[far_road].mean() > 0.9 and res.patch_label[far_bank].mean() < 0.2
 
 
 def test_discriminant_memory_and_reset():
@@ -735,3 +743,102 @@ def test_appearance_filter_keeps_the_lidar_from_teaching_its_mistakes():
     assert res.patch_label[5:, 10:20].mean() > 0.8  # the rest of the road stays road
     with pytest.raises(Exception, match="camera_positive_filter"):
         LabelerConfig(camera_positive_filter="sometimes")
+
+
+def test_trajectory_corridor_is_the_span_widened_by_k_widths():
+    from roadtrace.labeler.camera.discriminant import side_negatives, trajectory_corridor
+
+    traj = np.zeros((4, 20), bool)
+    traj[2, 8:10] = True  # width 2: k = 1 widens to columns 6-11
+    traj[3, 7:11] = True  # width 4: columns 3-14
+    cor = trajectory_corridor(traj, 1.0)
+    np.testing.assert_array_equal(np.nonzero(cor[2])[0], np.arange(6, 12))
+    np.testing.assert_array_equal(np.nonzero(cor[3])[0], np.arange(3, 15))
+    assert not cor[:2].any()  # rows the trajectory does not cross
+    np.testing.assert_array_equal(trajectory_corridor(traj, 0.0), traj)
+    # the corridor and the side negatives of the same k split the trajectory's rows
+    rows = traj.any(axis=1)
+    np.testing.assert_array_equal((cor | side_negatives(traj, 1.0))[rows], True)
+    assert not (cor & side_negatives(traj, 1.0)).any()
+    with pytest.raises(Exception, match="camera_negative_corridor"):
+        trajectory_corridor(traj, -1.0)
+
+
+def _oncoming_lane_scene(seed=0):
+    """Patch features (20 x 40) of a two-lane road in perspective: rows 0-2 sky; in row r >= 4
+    the ego lane covers columns 20 to 20 + w(r) - 1 and the oncoming lane the w(r) columns left
+    of it, w = 2 (row 4) ... 8 (row 19); banks elsewhere.  The oncoming lane looks almost like
+    the ego lane (the other lane's tracks: a small extra direction).  The trajectory covers
+    the ego lane in rows 8-19 (pixel mask, 2 x 2 pixels per patch).  Returns (features,
+    trajectory mask, ego lane, oncoming lane, banks) (the last three on the patch grid)."""
+    rng = np.random.default_rng(seed)
+    d = 6
+    white, side, sky, tracks = np.eye(d)[0], np.eye(d)[1], np.eye(d)[2], np.eye(d)[3]
+    h, w = 20, 40
+    f = np.empty((h, w, d))
+    f[:] = white - 0.3 * side  # bank
+    ego, lane = np.zeros((h, w), bool), np.zeros((h, w), bool)
+    for r in range(4, h):
+        wr = 2 + round(6 * (r - 4) / 15)
+        ego[r, 20:20 + wr] = True
+        lane[r, 20 - wr:20] = True
+    f[ego] = white + 0.3 * side
+    f[lane] = white + 0.3 * side + 0.3 * tracks
+    f[:3] = sky
+    f += 0.03 * rng.normal(size=f.shape)
+    banks = ~(ego | lane)
+    banks[:4] = False
+    traj = np.zeros((2 * h, 2 * w), bool)
+    traj[16:] = np.repeat(np.repeat(ego, 2, 0), 2, 1)[16:]
+    return f.astype(np.float32), traj, ego, lane, banks
+
+
+def test_lidar_negative_filter_drops_only_the_negatives_that_look_like_the_trajectory():
+    from roadtrace.labeler.camera.discriminant import lidar_negative_filter, side_negatives
+    from roadtrace.labeler.camera.prototype import trajectory_patches
+
+    f, traj_px, ego, lane, banks = _oncoming_lane_scene()
+    traj = trajectory_patches(traj_px, (20, 40), 0.5)
+    clean = side_negatives(traj, 3.0)
+    clean[:3] = True  # the top rows and the far sides: the negatives no lidar cue gave
+    assert not (clean & lane).any() and (clean & banks).any()
+    lidar_neg = (lane | banks) & ~clean  # the G cue: the oncoming lane *and* the banks
+    lidar_neg[:8] = False
+    kept = lidar_negative_filter(f, traj, lidar_neg, clean, margin=0.0)
+    assert not kept[lane].any()  # the oncoming lane (looks like the trajectory) is dropped
+    np.testing.assert_array_equal(kept[lidar_neg & banks], True)  # the banks stay negatives
+    # too few clean negatives: nothing is dropped
+    np.testing.assert_array_equal(
+        lidar_negative_filter(f, traj, lidar_neg, np.zeros_like(clean), min_patches=16), lidar_neg)
+
+
+def test_camera_taught_by_a_gradient_like_lidar_label_keeps_the_oncoming_lane():
+    """The G cue calls the oncoming lane's tracks non-road with confidence.  Without the
+    margin the camera learns it as background; with it the camera labels the lane road and
+    the banks still background; a corridor too narrow to reach the lane changes nothing."""
+    f, traj, ego, lane, banks = _oncoming_lane_scene()
+    lidar = np.where(np.repeat(np.repeat(ego, 2, 0), 2, 1), 1.0, 0.0).astype(np.float32)
+    lidar[:16] = np.nan  # the lidar knows rows 8-19; ego lane road, the rest background
+    near = np.zeros_like(lane)
+    near[8:] = True
+    base = LabelerConfig(min_refrence_feats=10, camera_negative_margin=None)
+
+    def label(**kw):
+        cam = CameraLabeler(backbone=object(), config=base.replace(**kw), min_feats_rule="count")
+        return cam.label_from_features(f, traj, lidar=lidar).patch_label
+
+    off = label()
+    assert off[lane & near].mean() < 0.3
+    on = label(camera_negative_margin=0.0, camera_negative_margin_within=2.0)
+    assert on[lane & near].mean() > 0.7
+    assert on[banks & near].mean() < 0.2
+    assert on[ego & near].mean() > 0.8
+    # within 0.4 widths: most of the lane (one width left of the trajectory) keeps its negatives
+    assert label(camera_negative_margin=0.0, camera_negative_margin_within=0.4)[lane & near].mean() < 0.5
+    # the camera alone (no lidar label) is not touched by the rule
+    cam = lambda cfg: CameraLabeler(backbone=object(), config=cfg, min_feats_rule="count")
+    np.testing.assert_array_equal(
+        cam(base).label_from_features(f, traj).patch_label,
+        cam(base.replace(camera_negative_margin=0.0)).label_from_features(f, traj).patch_label)
+    with pytest.raises(Exception, match="camera_negative_margin_within"):
+        LabelerConfig(camera_negative_margin_within=-1.0)

@@ -104,24 +104,63 @@ def training_patches(
 
 
 
-def side_negatives(trajectory: np.ndarray, k: float) -> np.ndarray:
-    """(h, w) bool: in each row the trajectory crosses, patches more than ``k`` times the row's
-    trajectory width left of its leftmost or right of its rightmost patch."""
+def _beside(trajectory: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """(rows (h,) bool: the rows the trajectory crosses, far (h, w) bool: patches more than
+    ``k`` times the row's trajectory width left of its leftmost or right of its rightmost
+    patch)."""
     traj = np.asarray(trajectory, bool)
+    if traj.ndim != 2:
+        raise CameraLabelError(f"trajectory: expected (h, w) patches, got shape {traj.shape}")
     h, w = traj.shape
-    out = np.zeros((h, w), bool)
-    if k <= 0:
-        return out
     rows = traj.any(axis=1)
-    if not rows.any():
-        return out
     left = np.argmax(traj, axis=1)
     right = w - 1 - np.argmax(traj[:, ::-1], axis=1)
     width = right - left + 1
     cols = np.arange(w)[None, :]
     far = (cols < (left - k * width)[:, None]) | (cols > (right + k * width)[:, None])
+    return rows, far
+
+
+def side_negatives(trajectory: np.ndarray, k: float) -> np.ndarray:
+    """(h, w) bool: in each row the trajectory crosses, patches more than ``k`` times the row's
+    trajectory width left of its leftmost or right of its rightmost patch."""
+    traj = np.asarray(trajectory, bool)
+    out = np.zeros(traj.shape, bool)
+    if k <= 0:
+        return out
+    rows, far = _beside(traj, k)
     out[rows] = far[rows]
     return out
+
+
+def trajectory_corridor(trajectory: np.ndarray, k: float) -> np.ndarray:
+    """(h, w) bool: in each row the trajectory crosses, the trajectory's span widened by ``k``
+    times the row's trajectory width on each side (k = 0: the span itself)."""
+    traj = np.asarray(trajectory, bool)
+    out = np.zeros(traj.shape, bool)
+    if k < 0:
+        raise CameraLabelError(f"camera_negative_corridor: must be >= 0, got {k}")
+    rows, far = _beside(traj, k)
+    out[rows] = ~far[rows]
+    return out
+
+
+def lidar_negative_filter(features: np.ndarray, trajectory: np.ndarray, lidar_negative: np.ndarray,
+                          clean_negative: np.ndarray, ridge: float = 1e-2, margin: float = 0.0,
+                          min_patches: int = 16) -> np.ndarray:
+    """The lidar-given negatives minus those that look like the trajectory.
+
+    A model fitted on the trajectory patches against ``clean_negative`` (negatives no lidar cue
+    gave: the top rows, the far sides) scores every patch; lidar negatives scoring above
+    ``margin`` (s is about +1 on the trajectory, -1 on the clean negatives) are dropped.  Too
+    few trajectory or clean negative patches: unchanged.
+    """
+    traj = np.asarray(trajectory, bool)
+    ln, cn = np.asarray(lidar_negative, bool), np.asarray(clean_negative, bool) & ~traj
+    if traj.sum() < min_patches or cn.sum() < min_patches:
+        return ln
+    s0 = ridge_score(features, fit_discriminant(features, traj, cn, ridge))
+    return ln & ~(s0 > margin)
 
 
 def appearance_filter(features: np.ndarray, trajectory: np.ndarray, positive: np.ndarray,

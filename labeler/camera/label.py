@@ -43,9 +43,11 @@ from .discriminant import (
     discriminant_label,
     side_negatives,
     fit_discriminant,
+    lidar_negative_filter,
     patch_label as lidar_patch_label,
     ridge_score,
     training_patches,
+    trajectory_corridor,
 )
 from .prototype import (
     MIN_FEATS_RULES,
@@ -269,6 +271,7 @@ class CameraLabeler:
         return int(pos.sum()) >= need and int(neg.sum()) >= need
 
     def _samples(self, traj, grid, lidar, features=None) -> tuple[np.ndarray, np.ndarray]:
+        """(positive, negative) patch masks of one frame (``features``: for the filters)."""
         c = self.config
         lp = None if lidar is None or c.camera_negatives == "top" else lidar_patch_label(lidar, grid)
         pos, neg = training_patches(traj, lp, c.camera_positive_threshold, c.camera_negative_threshold,
@@ -277,10 +280,29 @@ class CameraLabeler:
                                                                 c.camera_side_negatives_alone)
         if k > 0:
             neg = (neg | side_negatives(traj, k)) & ~pos
-        if features is not None and lp is not None and c.camera_positive_filter != "none":
+        if lp is None:
+            return pos, neg
+        if features is not None and c.camera_positive_filter != "none":
             pos, neg = appearance_filter(features, traj, pos, neg, c.camera_ridge,
                                          c.camera_filter_margin, c.camera_positive_filter,
                                          c.camera_min_patches)
+        # the negatives no lidar cue gave: the top rows and the far sides
+        top = training_patches(traj, None, top_rows=c.camera_negative_top_rows)[1]
+        if c.camera_negatives == "lidar":
+            top[:] = False
+        given = (top | side_negatives(traj, k)) & ~pos  # in neg already, whatever the lidar says
+        by_lidar = neg & ~given
+        kept = by_lidar
+        if c.camera_negative_corridor > 0:
+            kept = kept & ~trajectory_corridor(traj, c.camera_negative_corridor)
+        if features is not None and c.camera_negative_margin is not None:
+            clean = (top | side_negatives(traj, max(k, c.camera_side_negatives_alone))) & ~pos
+            within = (trajectory_corridor(traj, c.camera_negative_margin_within)
+                      if c.camera_negative_margin_within > 0 else np.ones_like(kept))
+            kept = (kept & ~within) | lidar_negative_filter(
+                features, traj, kept & within, clean, c.camera_ridge, c.camera_negative_margin,
+                c.camera_min_patches)
+        neg = (neg & ~by_lidar) | kept
         return pos, neg
 
     def _discriminant(self, f, traj, need, shape, lidar) -> CameraLabel:
