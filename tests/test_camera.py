@@ -557,7 +557,7 @@ def test_discriminant_separates_what_the_prototype_cannot():
     assert res.label.shape == (H, W) and np.isfinite(res.label).all()
     # the default margin's cost on this scene: the banks differ from the road along one small
     # direction and the sky is the only negative no lidar cue gave, so the trajectory-vs-sky
-    # model finds some near banks road-like and drops them (measured: far banks 0.11)
+    # model finds some near banks road-like and drops them (measured: far banks 0.04 -> 0.11)
     res = CameraLabeler(backbone=object(), config=cfg, min_feats_rule="count").label_from_features(
         f, traj, lidar=lidar)
     assert res.patch_label[far_road].mean() > 0.9 and res.patch_label[far_bank].mean() < 0.2

@@ -19,7 +19,7 @@ background, so l_cam is about 0.98 / 0.02 on the training classes and 0.5 on the
 boundary).  The camera then labels what the lidar does not reach (beyond its range, its
 field of view, under it) and disagrees with it where the appearance says otherwise.
 
-Two options against copying the lidar's mistakes (off by default; docs/camera-tuning.md):
+Options against copying the lidar's mistakes (docs/camera-tuning.md):
 
 * ``appearance_filter`` (``camera_positive_filter``): a first model is fitted on the trajectory
   alone against the negatives; lidar-given positives are kept only where that model also
@@ -30,6 +30,13 @@ Two options against copying the lidar's mistakes (off by default; docs/camera-tu
   crosses, the patches more than k trajectory widths beside it are negative (a lane is about
   one trajectory wide; the road rarely extends more than two lanes beside the ego track).
   Gives the camera alone (no lidar) negative evidence below the top rows.
+* ``lidar_negative_filter`` (``camera_negative_margin``, on by default: 0.1 within
+  ``camera_negative_margin_within`` = 2 trajectory widths, ``trajectory_corridor``): a first
+  model of the trajectory against the negatives no lidar cue gave (top rows, far sides)
+  scores every patch; lidar-given negatives near the trajectory that score above the margin
+  (they look like the driven surface: the G cue's ruts, the oncoming lane's tracks, the lane
+  ridge) are not learnt.  ``camera_negative_corridor`` (off) drops every lidar negative near
+  the trajectory instead.
 
 All functions are pure and vectorised; ``CameraLabeler`` (``labeler.camera.label``) holds the
 model of the last frame that had enough samples (the 200-rule, counted on the positives).
