@@ -33,8 +33,8 @@ DEFAULT_FAMILIES = ("countryside", "suburb", "flat-shoulder", "low-shoulder", "f
 # The defaults since this protocol's first run: height_downward_tolerance 0.15 (it was None)
 # and camera_side_negatives_alone 3 (it was 0); "before" is what they were.  Every other name
 # reproduces the configuration of that name in the tables of docs/camera-tuning.md.
-# Since the gen6 run, camera_negative_margin 0.1 within 2 trajectory widths (it was None);
-# "margin-off" is the defaults just before it; candidates named before it pin it off.
+# camera_negative_margin stays off by default (None); candidates named before it pin it off
+# (so they keep their figures if it ever becomes a default), the margin* candidates set it.
 OFF = {"camera_negative_margin": None}
 BEFORE = dict(OFF, height_downward_tolerance=None, camera_side_negatives_alone=0.0)
 CANDIDATES = {
@@ -61,11 +61,14 @@ CANDIDATES = {
     "margin-off": dict(OFF),
     "corridor1": dict(OFF, camera_negative_corridor=1.0),
     "corridor2": dict(OFF, camera_negative_corridor=2.0),
+    "margin0.1-in2": dict(camera_negative_margin=0.1, camera_negative_margin_within=2.0),
+    "margin0.1-in1": dict(camera_negative_margin=0.1, camera_negative_margin_within=1.0),
     "margin0": dict(camera_negative_margin=0.0, camera_negative_margin_within=0.0),
     "margin0.25": dict(camera_negative_margin=0.25, camera_negative_margin_within=0.0),
     "margin0-in2": dict(camera_negative_margin=0.0, camera_negative_margin_within=2.0),
     "filter-m05+side2+margin": dict(camera_positive_filter="appearance", camera_filter_margin=-0.5,
-                                    camera_side_negatives=2.0),
+                                    camera_side_negatives=2.0, camera_negative_margin=0.1,
+                                    camera_negative_margin_within=2.0),
 }
 PAIRINGS = (("C+H", "H"), ("C+G", "G"), ("C+H+G", "H+G"), ("C+H+G+CRF", "H+G+CRF"))
 

@@ -133,9 +133,10 @@ class LabelerConfig:
     # beside the trajectory, in its rows (0: everywhere).  camera_negative_corridor k > 0:
     # every lidar negative within k widths is dropped (measured, not a default: it lost on
     # flat and lower shoulders).  docs/camera-tuning.md "C+G below G": m = 0.1 within 2
-    # widths lifts C+G from 69.0 to 75.2 on the held-out report seeds (above G on every
-    # family) and C+H+G+CRF from 87.8 to 88.8, no family lower by more than 0.3.
-    camera_negative_margin: float | None = 0.1
+    # widths lifts C+G from 69.0 to 75.2 on the scene families' report seeds (above G on
+    # every family) and C+H+G+CRF 87.8 -> 88.8, but on the 1224x400 report sequences
+    # (40 frames) C+H+G+CRF falls 94.1 -> 93.5 (both scene kinds): off by default.
+    camera_negative_margin: float | None = None
     camera_negative_margin_within: float = 2.0
     camera_negative_corridor: float = 0.0
     # --- 12. fusion --------------------------------------------------------------------------

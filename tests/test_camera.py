@@ -546,20 +546,20 @@ def test_discriminant_separates_what_the_prototype_cannot():
     proto = CameraLabeler(backbone=object(), config=cfg, scoring="prototype", min_feats_rule="count")
     p = proto.label_from_features(f, traj).patch_label
     assert p[far_bank].mean() > 0.9  # the paper's prototype calls the snowbanks road
-    # without the lidar-negative margin: every near bank the lidar knows is a negative
-    cam = CameraLabeler(backbone=object(), config=cfg.replace(camera_negative_margin=None),
-                        min_feats_rule="count")
+    # without the lidar-negative margin (the default): every near bank the lidar knows is a negative
+    cam = CameraLabeler(backbone=object(), config=cfg, min_feats_rule="count")
     assert cam.scoring == "discriminant" and cam.needs_lidar
     res = cam.label_from_features(f, traj, lidar=lidar)
     assert res.source == "current"
     assert res.patch_label[far_road].mean() > 0.9 and res.patch_label[far_bank].mean() < 0.1
     assert res.patch_label[:5].mean() < 0.1  # sky
     assert res.label.shape == (H, W) and np.isfinite(res.label).all()
-    # the default margin's cost on this scene: the banks differ from the road along one small
-    # direction and the sky is the only negative no lidar cue gave, so the trajectory-vs-sky
-    # model finds some near banks road-like and drops them (measured: far banks 0.04 -> 0.11)
-    res = CameraLabeler(backbone=object(), config=cfg, min_feats_rule="count").label_from_features(
-        f, traj, lidar=lidar)
+    # the lidar-negative margin's cost on this scene: the banks differ from the road along one
+    # small direction and the sky is the only negative no lidar cue gave, so the
+    # trajectory-vs-sky model finds some near banks road-like and drops them (far banks 0.04 -> 0.11)
+    res = CameraLabeler(backbone=object(), config=cfg.replace(
+        camera_negative_margin=0.1, camera_negative_margin_within=2.0),
+        min_feats_rule="count").label_from_features(f, traj, lidar=lidar)
     assert res.patch_label[far_road].mean() > 0.9 and res.patch_label[far_bank].mean() < 0.2
 
 
@@ -814,7 +814,7 @@ def test_lidar_negative_filter_drops_only_the_negatives_that_look_like_the_traje
 
 def test_camera_taught_by_a_gradient_like_lidar_label_keeps_the_oncoming_lane():
     """The G cue calls the oncoming lane's tracks non-road with confidence.  Without the
-    margin the camera learns it as background; with it the camera labels the lane road and
+    margin (the default) the camera learns it as background; with it the camera labels the lane road and
     the banks still background; a corridor too narrow to reach the lane changes nothing."""
     f, traj, ego, lane, banks = _oncoming_lane_scene()
     lidar = np.where(np.repeat(np.repeat(ego, 2, 0), 2, 1), 1.0, 0.0).astype(np.float32)

@@ -30,8 +30,8 @@ Options against copying the lidar's mistakes (docs/camera-tuning.md):
   crosses, the patches more than k trajectory widths beside it are negative (a lane is about
   one trajectory wide; the road rarely extends more than two lanes beside the ego track).
   Gives the camera alone (no lidar) negative evidence below the top rows.
-* ``lidar_negative_filter`` (``camera_negative_margin``, on by default: 0.1 within
-  ``camera_negative_margin_within`` = 2 trajectory widths, ``trajectory_corridor``): a first
+* ``lidar_negative_filter`` (``camera_negative_margin``, off by default; measured at 0.1
+  within ``camera_negative_margin_within`` = 2 trajectory widths, ``trajectory_corridor``): a first
   model of the trajectory against the negatives no lidar cue gave (top rows, far sides)
   scores every patch; lidar-given negatives near the trajectory that score above the margin
   (they look like the driven surface: the G cue's ruts, the oncoming lane's tracks, the lane
