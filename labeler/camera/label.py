@@ -286,6 +286,8 @@ class CameraLabeler:
             pos, neg = appearance_filter(features, traj, pos, neg, c.camera_ridge,
                                          c.camera_filter_margin, c.camera_positive_filter,
                                          c.camera_min_patches)
+        if c.camera_negative_corridor <= 0 and c.camera_negative_margin is None:
+            return pos, neg
         # the negatives no lidar cue gave: the top rows and the far sides
         top = training_patches(traj, None, top_rows=c.camera_negative_top_rows)[1]
         if c.camera_negatives == "lidar":
