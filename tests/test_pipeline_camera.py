@@ -13,7 +13,7 @@ from roadtrace.labeler.layouts import open_sequence
 from roadtrace.labeler.metrics import Confusion, confusion
 from roadtrace.labeler.pipeline import Autolabeler
 
-MARGIN = {"small_suburb": 0.02, "full_countryside": 0.2}  # measured: +0.036, +0.36
+MARGIN = {"small_suburb": 0.02, "full_countryside": 0.2}  # measured: +0.023 (0.812 vs 0.789), +0.36
 PAPER = {"camera_scoring": "prototype", "features_layers": ["stage4", "stage6"],
          "features_normalization": "imagenet"}
 

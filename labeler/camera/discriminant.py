@@ -19,7 +19,7 @@ background, so l_cam is about 0.98 / 0.02 on the training classes and 0.5 on the
 boundary).  The camera then labels what the lidar does not reach (beyond its range, its
 field of view, under it) and disagrees with it where the appearance says otherwise.
 
-Two options against copying the lidar's mistakes (off by default; docs/camera-tuning.md):
+Options against copying the lidar's mistakes (docs/camera-tuning.md):
 
 * ``appearance_filter`` (``camera_positive_filter``): a first model is fitted on the trajectory
   alone against the negatives; lidar-given positives are kept only where that model also
@@ -30,6 +30,13 @@ Two options against copying the lidar's mistakes (off by default; docs/camera-tu
   crosses, the patches more than k trajectory widths beside it are negative (a lane is about
   one trajectory wide; the road rarely extends more than two lanes beside the ego track).
   Gives the camera alone (no lidar) negative evidence below the top rows.
+* ``lidar_negative_filter`` (``camera_negative_margin``, off by default; measured at 0.1
+  within ``camera_negative_margin_within`` = 2 trajectory widths, ``trajectory_corridor``): a first
+  model of the trajectory against the negatives no lidar cue gave (top rows, far sides)
+  scores every patch; lidar-given negatives near the trajectory that score above the margin
+  (they look like the driven surface: the G cue's ruts, the oncoming lane's tracks, the lane
+  ridge) are not learnt.  ``camera_negative_corridor`` (off) drops every lidar negative near
+  the trajectory instead.
 
 All functions are pure and vectorised; ``CameraLabeler`` (``labeler.camera.label``) holds the
 model of the last frame that had enough samples (the 200-rule, counted on the positives).
@@ -104,24 +111,63 @@ def training_patches(
 
 
 
-def side_negatives(trajectory: np.ndarray, k: float) -> np.ndarray:
-    """(h, w) bool: in each row the trajectory crosses, patches more than ``k`` times the row's
-    trajectory width left of its leftmost or right of its rightmost patch."""
+def _beside(trajectory: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """(rows (h,) bool: the rows the trajectory crosses, far (h, w) bool: patches more than
+    ``k`` times the row's trajectory width left of its leftmost or right of its rightmost
+    patch)."""
     traj = np.asarray(trajectory, bool)
+    if traj.ndim != 2:
+        raise CameraLabelError(f"trajectory: expected (h, w) patches, got shape {traj.shape}")
     h, w = traj.shape
-    out = np.zeros((h, w), bool)
-    if k <= 0:
-        return out
     rows = traj.any(axis=1)
-    if not rows.any():
-        return out
     left = np.argmax(traj, axis=1)
     right = w - 1 - np.argmax(traj[:, ::-1], axis=1)
     width = right - left + 1
     cols = np.arange(w)[None, :]
     far = (cols < (left - k * width)[:, None]) | (cols > (right + k * width)[:, None])
+    return rows, far
+
+
+def side_negatives(trajectory: np.ndarray, k: float) -> np.ndarray:
+    """(h, w) bool: in each row the trajectory crosses, patches more than ``k`` times the row's
+    trajectory width left of its leftmost or right of its rightmost patch."""
+    traj = np.asarray(trajectory, bool)
+    out = np.zeros(traj.shape, bool)
+    if k <= 0:
+        return out
+    rows, far = _beside(traj, k)
     out[rows] = far[rows]
     return out
+
+
+def trajectory_corridor(trajectory: np.ndarray, k: float) -> np.ndarray:
+    """(h, w) bool: in each row the trajectory crosses, the trajectory's span widened by ``k``
+    times the row's trajectory width on each side (k = 0: the span itself)."""
+    traj = np.asarray(trajectory, bool)
+    out = np.zeros(traj.shape, bool)
+    if k < 0:
+        raise CameraLabelError(f"camera_negative_corridor: must be >= 0, got {k}")
+    rows, far = _beside(traj, k)
+    out[rows] = ~far[rows]
+    return out
+
+
+def lidar_negative_filter(features: np.ndarray, trajectory: np.ndarray, lidar_negative: np.ndarray,
+                          clean_negative: np.ndarray, ridge: float = 1e-2, margin: float = 0.0,
+                          min_patches: int = 16) -> np.ndarray:
+    """The lidar-given negatives minus those that look like the trajectory.
+
+    A model fitted on the trajectory patches against ``clean_negative`` (negatives no lidar cue
+    gave: the top rows, the far sides) scores every patch; lidar negatives scoring above
+    ``margin`` (s is about +1 on the trajectory, -1 on the clean negatives) are dropped.  Too
+    few trajectory or clean negative patches: unchanged.
+    """
+    traj = np.asarray(trajectory, bool)
+    ln, cn = np.asarray(lidar_negative, bool), np.asarray(clean_negative, bool) & ~traj
+    if traj.sum() < min_patches or cn.sum() < min_patches:
+        return ln
+    s0 = ridge_score(features, fit_discriminant(features, traj, cn, ridge))
+    return ln & ~(s0 > margin)
 
 
 def appearance_filter(features: np.ndarray, trajectory: np.ndarray, positive: np.ndarray,
