@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 DEFAULT_FAMILIES = ("countryside", "suburb", "flat-shoulder", "low-shoulder", "flush-yards",
-                    "divided", "parked", "curves-crests", "bare-road")
+                    "divided", "parked", "curves-crests", "bare-road", "side-streets", "vibration")
 # LabelerConfig overrides per candidate (the first is the baseline: the current defaults).
 # The defaults since this protocol's first run: height_downward_tolerance 0.15 (it was None)
 # and camera_side_negatives_alone 3 (it was 0); "before" is what they were.  Every other name
