@@ -39,6 +39,10 @@ class TrainConfig:
     weight_decay: float = 0.0
     dice_weight: float = 0.0  # loss = BCE + dice_weight * soft dice (paper: not stated)
     max_steps: int | None = None  # stop after this many optimiser steps in all
+    # --- what each pixel teaches (this implementation's; the paper trains on the binary label) -
+    label_target: str = "hard"  # hard: the binary autolabel | soft: the fused soft label (soft/)
+    ignore_soft: tuple[float, float] | None = None  # (lo, hi): no loss where lo < soft label < hi
+    confidence_weight: bool = False  # weight each pixel's loss by |2 x soft label - 1|
     precise_bn: int = 0  # >0: re-estimate BatchNorm statistics on this many batches per epoch
     # --- input (paper: 1224x400) ------------------------------------------------------------
     height: int = 400
@@ -58,7 +62,14 @@ class TrainConfig:
                 v = (v,)
             v = tuple(str(x) for x in v)
             object.__setattr__(self, name, v)
+        if isinstance(self.ignore_soft, list):
+            object.__setattr__(self, "ignore_soft", tuple(self.ignore_soft))
         _validate(self)
+
+    @property
+    def uses_soft(self) -> bool:
+        """Whether training reads the fused soft labels (soft/<frame>.png)."""
+        return self.label_target == "soft" or self.ignore_soft is not None or self.confidence_weight
 
     def replace(self, **overrides) -> "TrainConfig":
         return from_mapping(overrides, base=self)
@@ -68,6 +79,7 @@ class TrainConfig:
         return plain_dict(self)
 
 
+LABEL_TARGETS = ("hard", "soft")
 _POSITIVE_INT = ("epochs", "batch_size", "height", "width")
 _NON_NEGATIVE_INT = ("val_gap", "workers", "seed", "precise_bn")
 
@@ -110,7 +122,15 @@ def _validate(cfg: TrainConfig) -> None:
     if not 0 < cfg.threshold < 1:
         raise ConfigError(f"threshold: must lie in (0, 1), got {cfg.threshold}")
     check_device("device", cfg.device)
-    for name in ("augment", "resume"):
+    if cfg.label_target not in LABEL_TARGETS:
+        raise ConfigError(f"label_target: must be one of {', '.join(LABEL_TARGETS)}, got {cfg.label_target!r}")
+    if cfg.ignore_soft is not None:
+        band = cfg.ignore_soft
+        if (not isinstance(band, tuple) or len(band) != 2
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in band)
+                or not 0 <= band[0] < band[1] <= 1):
+            raise ConfigError(f"ignore_soft: must be (lo, hi) with 0 <= lo < hi <= 1, or None; got {band!r}")
+    for name in ("augment", "resume", "confidence_weight"):
         if not isinstance(getattr(cfg, name), bool):
             raise ConfigError(f"{name}: expected true/false, got {getattr(cfg, name)!r}")
     overlap = set(cfg.data) & set(cfg.val_data)

@@ -23,10 +23,10 @@ import torch
 from torch.utils.data import Dataset
 
 from roadtrace.labeler.layouts import LayoutError, open_sequence
-from roadtrace.core.atomic import read_mask
+from roadtrace.core.atomic import read_mask, read_png
 
 from .augment import Augmenter
-from .imageops import resize_image, resize_mask
+from .imageops import resize_image, resize_mask, resize_soft
 
 
 class DataError(ValueError):
@@ -47,6 +47,10 @@ class AutolabelDir:
 
     def label_path(self, frame: str) -> Path:
         return self.dir / "labels" / f"{frame}.png"
+
+    def soft_path(self, frame: str) -> Path:
+        """The fused soft label (0..255) ``roadtrace autolabel`` writes next to the label."""
+        return self.dir / "soft" / f"{frame}.png"
 
     def trained_on(self, frames: int | None = None) -> dict[str, Any]:
         return {
@@ -140,15 +144,17 @@ class RoadDataset(Dataset):
     """Samples of ``parts`` resized to (height, width); optionally augmented.
 
     Item: ``{"image": float32 (3, H, W) in [0, 1], "label": float32 (H, W) autolabel {0, 1},
-    "gt": uint8 (H, W) ground truth (zeros where absent), "has_gt": bool}``.
+    "gt": uint8 (H, W) ground truth (zeros where absent), "has_gt": bool}``; with ``soft``
+    also ``"soft": float32 (H, W)``, the fused soft label in [0, 1] (``soft/<frame>.png``).
     """
 
     def __init__(self, parts: list[Part], height: int, width: int, augmenter: Augmenter | None = None,
-                 seed: int = 0):
+                 seed: int = 0, soft: bool = False):
         self.parts = list(parts)
         self.height, self.width = int(height), int(width)
         self.augmenter = augmenter
         self.seed = int(seed)
+        self.soft = bool(soft)
         self.items = [(p, f) for p, (_, frames) in enumerate(self.parts) for f in frames]
         self._seqs: dict[int, Any] = {}
         self._index: dict[int, dict[str, int]] = {}
@@ -197,18 +203,40 @@ class RoadDataset(Dataset):
             )
         return image, label, gt
 
+    def load_soft(self, i: int, shape: tuple[int, int]) -> np.ndarray:
+        """The fused soft label (uint8 0..255) of item ``i`` at the source resolution."""
+        p, name = self.items[i]
+        d = self.parts[p][0]
+        path = d.soft_path(name)
+        if not path.is_file():
+            raise DataError(f"autolabel dir {d.dir}: soft/{name}.png missing (the soft-label loss "
+                            "options need the fused soft labels `roadtrace autolabel` writes)")
+        try:
+            soft = read_png(path, rgb=False, what=f"soft label {name}")
+        except (ValueError, OSError) as e:
+            raise DataError(f"autolabel dir {d.dir}: frame {name}: {e}") from None
+        if soft.ndim != 2 or soft.shape != shape:
+            raise DataError(f"autolabel dir {d.dir}: soft label {name} is {soft.shape}, its image {shape}")
+        return soft
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         image, label, gt = self.load(i)
+        soft = self.load_soft(i, image.shape[:2]) if self.soft else None
         image = resize_image(image, self.height, self.width)
         masks = [resize_mask(label, self.height, self.width)]
         if gt is not None:
             masks.append(resize_mask(gt, self.height, self.width))
+        if soft is not None:  # last: nearest-neighbour geometry keeps its grey levels
+            masks.append(resize_soft(soft, self.height, self.width))
         if self.augmenter is not None:
             image, masks = self.augmenter(image, masks, self._generator())
         gt_out = masks[1] if gt is not None else np.zeros((self.height, self.width), np.uint8)
-        return {
+        item = {
             "image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))).float().div_(255.0),
             "label": torch.from_numpy(masks[0].astype(np.float32)),
             "gt": torch.from_numpy(gt_out.astype(np.uint8)),
             "has_gt": gt is not None,
         }
+        if soft is not None:
+            item["soft"] = torch.from_numpy(masks[-1].astype(np.float32) / 255.0)
+        return item

@@ -17,3 +17,14 @@ def resize_mask(mask: np.ndarray, height: int, width: int) -> np.ndarray:
     if m.shape == (height, width):
         return m
     return cv2.resize(m, (width, height), interpolation=cv2.INTER_NEAREST)
+
+
+def resize_soft(soft: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Resize an (H, W) uint8 soft label (0..255) to (height, width): area when shrinking in
+    both dimensions, else bilinear (the image rule, so a soft label stays a local average)."""
+    s = np.asarray(soft, np.uint8)
+    h, w = s.shape[:2]
+    if (h, w) == (height, width):
+        return s
+    interp = cv2.INTER_AREA if h >= height and w >= width else cv2.INTER_LINEAR
+    return cv2.resize(s, (width, height), interpolation=interp)

@@ -40,18 +40,56 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(core_device.resolve_device(name, core_device.cuda_count(torch), "device"))
 
 
-def dice_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1.0) -> torch.Tensor:
+def dice_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1.0,
+              weight: torch.Tensor | None = None) -> torch.Tensor:
     p = torch.sigmoid(logits).flatten(1)
     t = target.flatten(1)
+    if weight is not None:  # a pixel of weight 0 counts on neither side
+        w = weight.flatten(1)
+        p, t = p * w, t * w
     inter = (p * t).sum(1)
     return (1 - (2 * inter + eps) / (p.sum(1) + t.sum(1) + eps)).mean()
 
 
-def segmentation_loss(logits: torch.Tensor, target: torch.Tensor, dice_weight: float) -> torch.Tensor:
-    loss = F.binary_cross_entropy_with_logits(logits, target)
+def segmentation_loss(logits: torch.Tensor, target: torch.Tensor, dice_weight: float,
+                      weight: torch.Tensor | None = None) -> torch.Tensor:
+    """BCE (+ ``dice_weight`` x soft dice); with ``weight`` (same shape, >= 0) the BCE is the
+    weighted mean sum(w * bce) / sum(w), so pixels of weight 0 do not count at all."""
+    if weight is None:
+        loss = F.binary_cross_entropy_with_logits(logits, target)
+    else:
+        bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+        loss = (bce * weight).sum() / weight.sum().clamp_min(1e-6)
     if dice_weight > 0:
-        loss = loss + dice_weight * dice_loss(logits, target)
+        loss = loss + dice_weight * dice_loss(logits, target, weight=weight)
     return loss
+
+
+def pixel_weights(soft: torch.Tensor, ignore_soft: tuple[float, float] | None,
+                  confidence_weight: bool) -> torch.Tensor | None:
+    """Per-pixel loss weights from the fused soft label ``soft`` in [0, 1]: 0 where
+    ``ignore_soft[0] < soft < ignore_soft[1]``; times |2 soft - 1| with ``confidence_weight``
+    (a pixel the fusion is sure of weighs 1, one at 0.5 weighs 0).  None: no weighting."""
+    if ignore_soft is None and not confidence_weight:
+        return None
+    w = torch.ones_like(soft)
+    if ignore_soft is not None:
+        lo, hi = ignore_soft
+        w = torch.where((soft > lo) & (soft < hi), torch.zeros_like(w), w)
+    if confidence_weight:
+        w = w * (2 * soft - 1).abs()
+    return w
+
+
+def loss_inputs(batch: dict, config: TrainConfig, device: torch.device) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The training target (the binary autolabel, or the soft label with ``label_target``
+    "soft") and the per-pixel weights (``pixel_weights``) of a batch."""
+    labels = batch["label"].to(device, non_blocking=True)
+    if not config.uses_soft:
+        return labels, None
+    soft = batch["soft"].to(device, non_blocking=True)
+    target = soft if config.label_target == "soft" else labels
+    return target, pixel_weights(soft, config.ignore_soft, config.confidence_weight)
 
 
 @torch.no_grad()
@@ -162,7 +200,8 @@ def train(config: TrainConfig, *, progress: bool = True,
     split = split_train_val(data, val_data, config.val_fraction, config.val_gap)
     log(split.description)
     augmenter = Augmenter() if config.augment else None
-    train_ds = RoadDataset(split.train, config.height, config.width, augmenter, seed=config.seed)
+    train_ds = RoadDataset(split.train, config.height, config.width, augmenter, seed=config.seed,
+                           soft=config.uses_soft)
     val_ds = RoadDataset(split.val, config.height, config.width, None)
     if len(train_ds) < 2:
         raise ConfigError(f"data: {len(train_ds)} training frames; at least 2 are needed")
@@ -225,9 +264,9 @@ def train(config: TrainConfig, *, progress: bool = True,
             if len(batch["image"]) < 2:
                 continue  # BatchNorm cannot train on a single sample
             images = batch["image"].to(device, non_blocking=True)
-            labels = batch["label"].to(device, non_blocking=True)
+            target, weight = loss_inputs(batch, config, device)
             logits = seg(images)
-            loss = segmentation_loss(logits.float(), labels, config.dice_weight)
+            loss = segmentation_loss(logits.float(), target, config.dice_weight, weight)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"training loss is {float(loss)} at step {global_step}; lower --lr")
             optimizer.zero_grad(set_to_none=True)

@@ -17,7 +17,8 @@ _FIELDS = {
     "backbone_weights": "backbone_weights", "device": "device", "max_steps": "max_steps",
     "workers": "workers", "seed": "seed", "dice_weight": "dice_weight",
     "val_fraction": "val_fraction", "val_gap": "val_gap", "weight_decay": "weight_decay",
-    "threshold": "threshold", "precise_bn": "precise_bn",
+    "threshold": "threshold", "precise_bn": "precise_bn", "label_target": "label_target",
+    "ignore_soft": "ignore_soft",
 }
 
 
@@ -55,6 +56,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--threshold", type=float, help="road probability threshold (default 0.5)")
     a("--precise-bn", type=int, metavar="N",
       help="after each epoch re-estimate BatchNorm statistics on N training batches (default 0: off)")
+    a("--label-target", choices=("hard", "soft"),
+      help="BCE target: the binary autolabel (hard, default) or the fused soft label (soft/)")
+    a("--ignore-soft", type=float, nargs=2, metavar=("LO", "HI"),
+      help="no loss on pixels whose fused soft label lies strictly between LO and HI (e.g. 0.3 0.7)")
+    a("--confidence-weight", action="store_true", help="weight each pixel's loss by |2 x soft label - 1|")
     a("--no-augment", action="store_true", help="train without augmentation")
     a("--resume", action="store_true", help="continue RUN_DIR/last.pt")
     a("--quiet", action="store_true", help="no progress bars")
@@ -87,6 +93,8 @@ def _run(args: argparse.Namespace) -> dict:
     overrides = {f: getattr(args, k) for k, f in _FIELDS.items() if getattr(args, k, None) is not None}
     if getattr(args, "no_augment", False):
         overrides["augment"] = False
+    if getattr(args, "confidence_weight", False):
+        overrides["confidence_weight"] = True
     if args.resume:
         overrides.pop("out", None)
         config = config_for_resume(args.out, **overrides)
