@@ -32,6 +32,27 @@ SCENES = {  # name -> (scene, seed); seeds not used for tuning anything
 }
 
 
+# The demo's training settings besides arch / epochs / size (TrainConfig fields); the predictor
+# report (bench/predictor_report.py) trains with the same ones.
+TRAIN_SETTINGS = {"batch_size": 8, "precise_bn": 4}
+
+
+def synthesize_scenes(data: Path, scenes: dict[str, tuple[str, int, int]], every: float,
+                      size: list[str]) -> None:
+    """``roadtrace synth`` DATA/NAME for each NAME -> (scene family, seed, frames) not there yet;
+    ``size`` is ["--width", W, "--height", H]."""
+    for name, (scene, seed, n) in scenes.items():
+        if not (data / name / "sequence.json").is_file():
+            _run(["synth", str(data / name), "--family", scene, "--frames", str(n), "--seed", str(seed),
+                  "--every", str(every), "--name", name, *size])
+
+
+def autolabel_sequences(data: Path, labels: Path, names: list[str], workers: int) -> None:
+    """``roadtrace autolabel`` DATA/NAME into LABELS/NAME (default configuration; resumes)."""
+    for name in names:
+        _run(["autolabel", str(data / name), "--out", str(labels / name), "--workers", str(workers)])
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="demo-out", help="folder for every output (default demo-out)")
     p.add_argument("--frames", type=int, default=16, help="frames per training sequence (default 16)")
@@ -144,16 +165,12 @@ def run(args) -> int:
     data, labels = out / "data", out / "labels"
 
     _step(1, "synthesize winter sequences")
-    for name, (scene, seed) in SCENES.items():
-        n = held if name.startswith("heldout") else frames
-        if not (data / name / "sequence.json").is_file():
-            _run(["synth", str(data / name), "--scene", scene, "--frames", str(n), "--seed", str(seed),
-                  "--every", str(every), "--name", name, *size])
+    synthesize_scenes(data, {name: (scene, seed, held if name.startswith("heldout") else frames)
+                             for name, (scene, seed) in SCENES.items()}, every, size)
     train_names = [n for n in SCENES if not n.startswith("heldout")]
 
     _step(2, "autolabel the training sequences (no human labels)")
-    for name in train_names:
-        _run(["autolabel", str(data / name), "--out", str(labels / name), "--workers", str(args.workers)])
+    autolabel_sequences(data, labels, train_names, args.workers)
 
     _step(3, "ablation (paper Table 1) against the synthetic ground truth")
     tables = {}
@@ -167,8 +184,8 @@ def run(args) -> int:
     run_dir = out / "run"
     if not (run_dir / "best.pt").is_file():
         _run(["train", "--data", *[str(labels / n) for n in train_names], "--out", str(run_dir),
-              "--arch", args.arch, "--epochs", str(epochs), "--batch-size", "8", *train_hw,
-              "--precise-bn", "4"], log=out / "train.log")
+              "--arch", args.arch, "--epochs", str(epochs), "--batch-size", str(TRAIN_SETTINGS["batch_size"]),
+              *train_hw, "--precise-bn", str(TRAIN_SETTINGS["precise_bn"])], log=out / "train.log")
     print((out / "train.log").read_text()[-600:] if (out / "train.log").is_file() else "", flush=True)
 
     _step(5, "export to ONNX (verified against torch)")

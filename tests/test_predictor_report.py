@@ -1,0 +1,91 @@
+"""bench/predictor_report.py: autolabel and predictor scored on the same held-out frames, the
+figures it prints recomputed from the masks it saved."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+try:
+    from tests.fixtures_predictor import make_autolabel_dir, make_native_sequence
+except ImportError:  # tests/ on sys.path instead of the repo root
+    from fixtures_predictor import make_autolabel_dir, make_native_sequence
+
+from bench import predictor_report as pr
+from roadtrace.core import atomic
+from roadtrace.core.metrics import Confusion, confusion
+from roadtrace.labeler.layouts import open_sequence
+
+
+def _prepared(out):
+    """A training and a held-out sequence with their (fake, far rows missing) autolabels where
+    the report looks for them, so it reuses them instead of synthesizing and labelling."""
+    for name, seed, n in (("countryside-1", 1, 8), ("heldout-suburb-2", 2, 4)):
+        seq = make_native_sequence(out / "data" / name, name, n, seed=seed)
+        d = make_autolabel_dir(out / "labels" / name, seq, far_rows_missing=3)
+        m = json.loads((d / "manifest.json").read_text())
+        m["status"] = "complete"
+        if name.startswith("heldout"):  # a held-out frame without autolabel is not compared
+            m["frames"].remove("000001")
+            (d / "labels" / "000001.png").unlink()
+        (d / "manifest.json").write_text(json.dumps(m))
+    return out
+
+
+def test_report_scores_both_on_the_same_frames_and_matches_the_masks(tmp_path, capsys):
+    out = _prepared(tmp_path)
+    rc = pr.main([str(out), "--train", "countryside:1", "--heldout", "suburb:2", "--epochs", "1",
+                  "--height", "64", "--width", "160", "--batch-size", "4", "--precise-bn", "0",
+                  "--train-workers", "0", "--run", "r"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    rep = json.loads((out / "runs" / "r" / "report.json").read_text())
+    assert rep["train"] == ["countryside-1"] and rep["heldout"] == ["heldout-suburb-2"]
+    per = rep["per_frame"]["heldout-suburb-2"]
+    assert sorted(per) == ["000000", "000002", "000003"]  # 000001 has no autolabel
+    assert all(set(v) == {"autolabel", "predictor"} for v in per.values())
+    # recompute from the saved masks and the sequence's ground truth
+    seq = open_sequence(out / "data" / "heldout-suburb-2")
+    tot = {"autolabel": Confusion(0, 0, 0), "predictor": Confusion(0, 0, 0)}
+    dirs = {"autolabel": out / "labels" / "heldout-suburb-2", "predictor": out / "runs" / "r" / "pred" / "heldout-suburb-2"}
+    for i, f in enumerate(seq.frame_names):
+        if f not in per:
+            continue
+        gt = seq.image_and_gt(i)[1]
+        for k, d in dirs.items():
+            c = confusion(atomic.read_mask(d / "labels" / f"{f}.png"), gt)
+            assert per[f][k] == [c.tp, c.fp, c.fn]
+            tot[k] = tot[k] + c
+    for group in ("suburb", "all"):
+        s = rep["summary"][group]
+        assert s["frames"] == 3
+        for k in tot:
+            assert s[k]["iou"] == pytest.approx(tot[k].scores()["iou"])
+        assert s["gap"] == pytest.approx(tot["predictor"].scores()["iou"] - tot["autolabel"].scores()["iou"])
+    auto, pred = 100 * tot["autolabel"].scores()["iou"], 100 * tot["predictor"].scores()["iou"]
+    assert 50 < auto < 100  # the fake autolabel misses the far rows
+    row = next(line for line in printed.splitlines() if line.startswith("all "))
+    assert row.split()[1:5] == ["3", f"{auto:.1f}", f"{pred:.1f}", f"{pred - auto:+.1f}"]
+    # only the training sequence's autolabels were trained on; the held-out one validated
+    from roadtrace.predictor.checkpoint import load_checkpoint
+
+    ck = load_checkpoint(out / "runs" / "r" / "last.pt")
+    assert [t["seq"] or t["dir"].split("/")[-1] for t in ck["trained_on"]] == ["countryside-1"]
+    # a second call re-scores the same run instead of training again
+    (out / "runs" / "r" / "report.json").unlink()
+    assert pr.main([str(out), "--train", "countryside:1", "--heldout", "suburb:2", "--epochs", "1",
+                    "--height", "64", "--width", "160", "--batch-size", "4", "--precise-bn", "0",
+                    "--train-workers", "0", "--run", "r"]) == 0
+    assert "reuse" in capsys.readouterr().out
+    assert json.loads((out / "runs" / "r" / "report.json").read_text())["per_frame"] == rep["per_frame"]
+
+
+def test_bad_specs_are_named():
+    with pytest.raises(SystemExit, match="different seeds"):
+        pr.main(["/tmp/x", "--train", "countryside:1", "--heldout", "suburb:1"])
+    with pytest.raises(SystemExit, match="--heldout: unknown family 'moon'"):
+        pr.main(["/tmp/x", "--heldout", "moon:3"])
+    assert pr.sequence_name("countryside", 501, False) == "countryside"  # the demo's sequence
+    assert pr.sequence_name("countryside", 601, True) == "heldout-countryside"
+    assert pr.sequence_name("divided", 7, True) == "heldout-divided-7"
