@@ -3,7 +3,7 @@ sequences, score autolabel and predictor on the *same* held-out frames of others
 
     python -m bench.predictor_report OUT [--train countryside:501,suburb:502]
         [--heldout countryside:601,suburb:602] [--frames 16] [--heldout-frames 8]
-        [--epochs 12] [--height 200 --width 612] [--run NAME] [training options...]
+        [--epochs 12[,30]] [--height 200 --width 612] [--run NAME] [training options...]
 
 1. Synthesizes every sequence that is not there yet (``roadtrace synth --family F --seed S``,
    the demo's ``synthesize_scenes``) under OUT/data; the defaults are the demo's seeds, so a
@@ -19,8 +19,11 @@ sequences, score autolabel and predictor on the *same* held-out frames of others
    what ``roadtrace predict`` does) and prints, on the frames that have an autolabel, a
    prediction and ground truth, the autolabel IoU and the predictor IoU against the ground
    truth and the gap, TP/FP/FN summed per scene family and over all (``core.metrics``).
+   ``--epochs 12,30`` scores the run after 12 epochs, then continues it (``resume``: the same
+   as one 30-epoch run, the learning rate is constant) and scores it again.
 
-Everything, per-frame counts included, is in OUT/runs/RUN/report.json; the table in report.txt.
+Everything, per-frame counts included, is in OUT/runs/RUN/report-eN.json (report.json: the
+last stage); the table in report-eN.txt.
 """
 from __future__ import annotations
 
@@ -144,7 +147,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a("--workers", type=int, default=1, help="autolabel worker processes")
     a("--run", default=None, help="run name under OUT/runs (default: from the training options)")
     a("--arch", default="lraspp_mobilenet_v3_large", help="segmenter (default: the demo's embedded arch)")
-    a("--epochs", type=int, default=12, help="epochs (default 12, the demo's)")
+    a("--epochs", default="12", help="epochs (default 12, the demo's); N,M,...: train to N, score, "
+                                     "continue the same run to M, score again")
     a("--height", type=int, default=200, help="training height (default 200, the demo's)")
     a("--width", type=int, default=612, help="training width (default 612, the demo's)")
     a("--batch-size", type=int, default=demo.TRAIN_SETTINGS["batch_size"])
@@ -154,13 +158,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a("--ignore-soft", type=float, nargs=2, metavar=("LO", "HI"), default=None)
     a("--confidence-weight", action="store_true")
     a("--no-augment", action="store_true")
+    a("--backbone-weights", default=None, metavar="FILE", help="local ImageNet backbone weights (TrainConfig)")
+    a("--device", default="auto", help="auto | cpu | cuda | cuda:N (default auto)")
     a("--train-workers", type=int, default=2, help="data-loader processes (default 2)")
     a("--seed", type=int, default=0)
     a("--threads", type=int, default=2, help="torch threads (default 2)")
 
 
 def run_name(a) -> str:
-    parts = [f"e{a.epochs}", f"{a.width}x{a.height}"]
+    parts = [f"e{parse_epochs(a.epochs)[0]}", f"{a.width}x{a.height}"]
+    if a.arch != "lraspp_mobilenet_v3_large":
+        parts.insert(0, a.arch)
     if a.label_target != "hard":
         parts.append(a.label_target)
     if a.ignore_soft:
@@ -208,66 +216,98 @@ def main(argv=None) -> int:
     todo = [n for n in train_names + held_names if not autolabel_complete(labels / n)]
     demo.autolabel_sequences(data, labels, todo, a.workers)
 
+    stages = parse_epochs(a.epochs)
     name = a.run or run_name(a)
     run_dir = out / "runs" / name
     overrides = dict(data=tuple(str(labels / n) for n in train_names),
                      val_data=tuple(str(labels / n) for n in held_names), out=str(run_dir),
-                     arch=a.arch, epochs=a.epochs, height=a.height, width=a.width, batch_size=a.batch_size,
+                     arch=a.arch, epochs=stages[0], height=a.height, width=a.width, batch_size=a.batch_size,
                      precise_bn=a.precise_bn, label_target=a.label_target,
                      ignore_soft=tuple(a.ignore_soft) if a.ignore_soft else None,
                      confidence_weight=a.confidence_weight, augment=not a.no_augment,
-                     workers=a.train_workers, seed=a.seed, device="cpu")
+                     workers=a.train_workers, seed=a.seed, device=a.device,
+                     backbone_weights=a.backbone_weights)
     if a.lr is not None:
         overrides["lr"] = a.lr
     config = TrainConfig(**overrides)
     ckpt = run_dir / "last.pt"
-    t_train = time.time()
-    if ckpt.is_file() and _stored_config(run_dir) == config.to_dict() and _epochs_done(run_dir) == a.epochs:
-        print(f"== reuse {ckpt}", flush=True)
-        history = json.loads((run_dir / "history.json").read_text())["epochs"]
-    else:
-        if ckpt.is_file():
-            raise SystemExit(f"{run_dir} already holds a run; remove it or pass another --run")
-        print(f"== train {a.arch} on {', '.join(train_names)} ({a.epochs} epochs at {a.width}x{a.height})",
-              flush=True)
-        history = train(config, progress=False)["history"]
-    train_min = (time.time() - t_train) / 60
-
-    print("== predict the held-out frames and score them", flush=True)
-    per_seq = {}
-    for n in held_names:
-        pred_dir = run_dir / "pred" / n
-        predict_sequence(data / n, ckpt, pred_dir, device="cpu", progress=False)
-        gt = ground_truth(data / n)
-        auto_frames = json.loads((labels / n / "manifest.json").read_text())["frames"]
-        per_seq[n] = score_frames(gt, {"autolabel": read_masks(labels / n, auto_frames),
-                                       "predictor": read_masks(pred_dir, gt)})
-    summary = summarize(per_seq, family_of)
+    if ckpt.is_file() and not _same_run(_stored_config(run_dir), config.to_dict()):
+        raise SystemExit(f"{run_dir} already holds a run with other settings; remove it or pass another --run")
     train_auto = {}
     for n in train_names:  # what the predictor was taught with: its labels against the truth
-        gt = ground_truth(data / n)
-        frames = json.loads((labels / n / "manifest.json").read_text())["frames"]
-        rows = score_frames(gt, {"autolabel": read_masks(labels / n, frames)})
+        rows = score_frames(ground_truth(data / n), {"autolabel": read_masks(labels / n, _labelled(labels / n))})
         train_auto[n] = summed([r["autolabel"] for r in rows.values()])["iou"]
+    for epochs in stages:  # each stage continues the last one (resume: as one longer run)
+        done = _epochs_done(run_dir) if ckpt.is_file() else 0
+        stage_json = run_dir / f"report-e{epochs}.json"
+        if done > epochs:
+            if not stage_json.is_file():
+                raise SystemExit(f"{run_dir} is trained to {done} epochs, past {epochs}; pass another --run")
+            print((run_dir / f"report-e{epochs}.txt").read_text(), end="", flush=True)
+            continue
+        t_train = time.time()
+        if done == epochs:
+            print(f"== reuse {ckpt} ({done} epochs)", flush=True)
+            history = json.loads((run_dir / "history.json").read_text())["epochs"]
+        else:
+            print(f"== train {a.arch} on {', '.join(train_names)} (epochs {done + 1}-{epochs} at "
+                  f"{a.width}x{a.height})", flush=True)
+            history = train(config.replace(epochs=epochs, resume=done > 0), progress=False)["history"]
+        train_min = (time.time() - t_train) / 60
 
-    title = (f"predictor ({a.arch}, {a.epochs} epochs at {a.width}x{a.height}, run {name}) trained on the "
-             f"autolabels of {', '.join(train_names)}; scored with its autolabels on the same held-out frames "
-             f"of {', '.join(held_names)} against ground truth (IoU x 100, TP/FP/FN summed)")
-    text = "\n".join([title, format_table(summary),
-                      "autolabel IoU of the training sequences: "
-                      + ", ".join(f"{n} {100 * v:.1f}" for n, v in train_auto.items()),
-                      "held-out IoU per epoch at the training size (monitor only, last.pt is scored): "
-                      + " ".join(f"{100 * e['val_iou_gt']:.1f}" for e in history if e.get("val_iou_gt") is not None),
-                      f"train {train_min:.1f} min; all {(time.time() - t0) / 60:.1f} min"])
-    print(text, flush=True)
-    atomic.write_json(run_dir / "report.json", {
-        "train": train_names, "heldout": held_names, "families": family_of, "config": config.to_dict(),
-        "checkpoint": str(ckpt), "summary": summary, "per_frame": per_seq,
-        "train_autolabel_iou": train_auto,
-        "epoch_val_iou_gt": [e.get("val_iou_gt") for e in history],
-        "train_minutes": round(train_min, 2), "minutes": round((time.time() - t0) / 60, 2)})
-    atomic.write_text(run_dir / "report.txt", text + "\n")
+        print("== predict the held-out frames and score them", flush=True)
+        per_seq = {}
+        for n in held_names:
+            pred_dir = run_dir / f"pred-e{epochs}" / n
+            predict_sequence(data / n, ckpt, pred_dir, device=a.device, progress=False)
+            gt = ground_truth(data / n)
+            per_seq[n] = score_frames(gt, {"autolabel": read_masks(labels / n, _labelled(labels / n)),
+                                           "predictor": read_masks(pred_dir, gt)})
+        summary = summarize(per_seq, family_of)
+        title = (f"predictor ({a.arch}, {epochs} epochs at {a.width}x{a.height}, run {name}) trained on the "
+                 f"autolabels of {', '.join(train_names)}; scored with its autolabels on the same held-out "
+                 f"frames of {', '.join(held_names)} against ground truth (IoU x 100, TP/FP/FN summed)")
+        text = "\n".join([
+            title, format_table(summary),
+            "autolabel IoU of the training sequences: " + ", ".join(f"{n} {100 * v:.1f}" for n, v in train_auto.items()),
+            "held-out IoU per epoch at the training size (monitor only, last.pt is scored): "
+            + " ".join(f"{100 * e['val_iou_gt']:.1f}" for e in history if e.get("val_iou_gt") is not None),
+            f"this stage trained {train_min:.1f} min; {(time.time() - t0) / 60:.1f} min since the start"])
+        print(text, flush=True)
+        report = {
+            "train": train_names, "heldout": held_names, "families": family_of,
+            "config": config.replace(epochs=epochs).to_dict(), "epochs": epochs,
+            "checkpoint": str(ckpt), "summary": summary, "per_frame": per_seq,
+            "train_autolabel_iou": train_auto, "epoch_val_iou_gt": [e.get("val_iou_gt") for e in history],
+            "epoch_seconds": [e.get("time_s") for e in history],
+            "stage_train_minutes": round(train_min, 2), "minutes": round((time.time() - t0) / 60, 2)}
+        for stem in (f"report-e{epochs}", "report"):  # report.json: the last stage
+            atomic.write_json(run_dir / f"{stem}.json", report)
+            atomic.write_text(run_dir / f"{stem}.txt", text + "\n")
     return 0
+
+
+def parse_epochs(text: str) -> list[int]:
+    """"12" or "12,30" (stages of one run, each scored) -> increasing positive ints."""
+    try:
+        stages = [int(x) for x in str(text).split(",") if x]
+    except ValueError:
+        raise SystemExit(f"--epochs: {text!r} is not N or N,M,...") from None
+    if not stages or any(e <= 0 for e in stages) or stages != sorted(set(stages)):
+        raise SystemExit(f"--epochs: {text!r} must be increasing positive numbers")
+    return stages
+
+
+def _labelled(d: Path) -> list[str]:
+    return json.loads((d / "manifest.json").read_text())["frames"]
+
+
+def _same_run(stored: dict | None, config: dict) -> bool:
+    """Same settings apart from how far it was trained (epochs, resume)."""
+    if stored is None:
+        return False
+    skip = ("epochs", "resume")
+    return {k: v for k, v in stored.items() if k not in skip} == {k: v for k, v in config.items() if k not in skip}
 
 
 def _stored_config(run_dir: Path) -> dict | None:

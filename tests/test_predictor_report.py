@@ -48,7 +48,7 @@ def test_report_scores_both_on_the_same_frames_and_matches_the_masks(tmp_path, c
     # recompute from the saved masks and the sequence's ground truth
     seq = open_sequence(out / "data" / "heldout-suburb-2")
     tot = {"autolabel": Confusion(0, 0, 0), "predictor": Confusion(0, 0, 0)}
-    dirs = {"autolabel": out / "labels" / "heldout-suburb-2", "predictor": out / "runs" / "r" / "pred" / "heldout-suburb-2"}
+    dirs = {"autolabel": out / "labels" / "heldout-suburb-2", "predictor": out / "runs" / "r" / "pred-e1" / "heldout-suburb-2"}
     for i, f in enumerate(seq.frame_names):
         if f not in per:
             continue
@@ -72,13 +72,18 @@ def test_report_scores_both_on_the_same_frames_and_matches_the_masks(tmp_path, c
 
     ck = load_checkpoint(out / "runs" / "r" / "last.pt")
     assert [t["seq"] or t["dir"].split("/")[-1] for t in ck["trained_on"]] == ["countryside-1"]
-    # a second call re-scores the same run instead of training again
-    (out / "runs" / "r" / "report.json").unlink()
-    assert pr.main([str(out), "--train", "countryside:1", "--heldout", "suburb:2", "--epochs", "1",
-                    "--height", "64", "--width", "160", "--batch-size", "4", "--precise-bn", "0",
-                    "--train-workers", "0", "--run", "r"]) == 0
+    # stages: the same run is re-scored at 1 epoch (not retrained), then continued to 2
+    args = [str(out), "--train", "countryside:1", "--heldout", "suburb:2", "--height", "64", "--width", "160",
+            "--batch-size", "4", "--precise-bn", "0", "--train-workers", "0", "--run", "r"]
+    assert pr.main(args + ["--epochs", "1,2"]) == 0
     assert "reuse" in capsys.readouterr().out
-    assert json.loads((out / "runs" / "r" / "report.json").read_text())["per_frame"] == rep["per_frame"]
+    assert json.loads((out / "runs" / "r" / "report-e1.json").read_text())["per_frame"] == rep["per_frame"]
+    e2 = json.loads((out / "runs" / "r" / "report.json").read_text())
+    assert e2["epochs"] == 2 and len(e2["epoch_val_iou_gt"]) == 2
+    assert e2["epoch_val_iou_gt"][0] == rep["epoch_val_iou_gt"][0]  # continued, not restarted
+    assert sorted(e2["per_frame"]["heldout-suburb-2"]) == sorted(per)
+    with pytest.raises(SystemExit, match="other settings"):
+        pr.main(args + ["--epochs", "3", "--lr", "0.01"])
 
 
 def test_bad_specs_are_named():
