@@ -94,3 +94,26 @@ def test_bad_specs_are_named():
     assert pr.sequence_name("countryside", 501, False) == "countryside"  # the demo's sequence
     assert pr.sequence_name("countryside", 601, True) == "heldout-countryside"
     assert pr.sequence_name("divided", 7, True) == "heldout-divided-7"
+
+
+def test_the_demos_synth_and_autolabel_steps(tmp_path, monkeypatch):
+    """The demo's loops, now functions the report calls: the commands they run, and a sequence
+    already there is not synthesized again."""
+    from roadtrace import demo
+    from roadtrace.datasets.synthetic.world import SceneConfig, family_config
+
+    calls = []
+    monkeypatch.setattr(demo, "_run", lambda cmd, log=None: calls.append(cmd) or "")
+    (tmp_path / "data" / "a").mkdir(parents=True)
+    (tmp_path / "data" / "a" / "sequence.json").write_text("{}")
+    demo.synthesize_scenes(tmp_path / "data", {"a": ("suburb", 1, 4), "b": ("divided", 2, 3)}, 6.0,
+                           ["--width", "408", "--height", "136"])
+    assert calls == [["synth", str(tmp_path / "data" / "b"), "--family", "divided", "--frames", "3", "--seed", "2",
+                      "--every", "6.0", "--name", "b", "--width", "408", "--height", "136"]]
+    calls.clear()
+    demo.autolabel_sequences(tmp_path / "data", tmp_path / "labels", ["a", "b"], 2)
+    assert [c[:4] for c in calls] == [["autolabel", str(tmp_path / "data" / n), "--out", str(tmp_path / "labels" / n)]
+                                      for n in ("a", "b")]
+    # the demo's scenes were `--scene NAME`; `--family NAME` is the same world for both
+    for scene in ("countryside", "suburb"):
+        assert family_config(scene) == SceneConfig.for_scene(scene)
