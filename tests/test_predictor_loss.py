@@ -130,3 +130,28 @@ def test_training_with_every_pixel_ignored_learns_nothing(tmp_path):
     # the same run without the band does learn
     summary = train(cfg.replace(ignore_soft=None, out=str(tmp_path / "run2")), progress=False, log=lambda m: None)
     assert all(x > 0 for x in summary["history"][0]["step_loss"])
+
+
+def test_train_cli_passes_the_label_options(monkeypatch, capsys):
+    import argparse
+
+    import roadtrace.predictor.train as train_mod
+    from roadtrace.predictor import train_cli
+
+    seen = {}
+
+    def fake_train(config, progress=True):
+        seen["config"] = config
+        return {"best_val_iou": 0.5, "history": []}
+
+    monkeypatch.setattr(train_mod, "train", fake_train)
+    p = argparse.ArgumentParser()
+    train_cli.add_arguments(p)
+    args = p.parse_args(["--data", "a", "--out", "r", "--ignore-soft", "0.3", "0.7", "--label-target", "soft",
+                         "--confidence-weight"])
+    assert train_cli.run(args) == 0
+    c = seen["config"]
+    assert (c.ignore_soft, c.label_target, c.confidence_weight) == ((0.3, 0.7), "soft", True) and c.uses_soft
+    args = p.parse_args(["--data", "a", "--out", "r", "--ignore-soft", "0.8", "0.2"])
+    assert train_cli.run(args) == 2
+    assert "ignore_soft" in capsys.readouterr().err
