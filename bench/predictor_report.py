@@ -154,6 +154,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a("--batch-size", type=int, default=demo.TRAIN_SETTINGS["batch_size"])
     a("--precise-bn", type=int, default=demo.TRAIN_SETTINGS["precise_bn"])
     a("--lr", type=float, default=None, help="Adam learning rate (default TrainConfig's)")
+    a("--lr-schedule", choices=("constant", "cosine"), default="constant",
+      help="constant (default) or cosine over the first stage's epochs")
     a("--label-target", choices=("hard", "soft"), default="hard")
     a("--ignore-soft", type=float, nargs=2, metavar=("LO", "HI"), default=None)
     a("--confidence-weight", action="store_true")
@@ -169,6 +171,8 @@ def run_name(a) -> str:
     parts = [f"e{parse_epochs(a.epochs)[0]}", f"{a.width}x{a.height}"]
     if a.arch != "lraspp_mobilenet_v3_large":
         parts.insert(0, a.arch)
+    if a.lr_schedule != "constant":
+        parts.append(a.lr_schedule)
     if a.label_target != "hard":
         parts.append(a.label_target)
     if a.ignore_soft:
@@ -222,7 +226,7 @@ def main(argv=None) -> int:
     overrides = dict(data=tuple(str(labels / n) for n in train_names),
                      val_data=tuple(str(labels / n) for n in held_names), out=str(run_dir),
                      arch=a.arch, epochs=stages[0], height=a.height, width=a.width, batch_size=a.batch_size,
-                     precise_bn=a.precise_bn, label_target=a.label_target,
+                     precise_bn=a.precise_bn, label_target=a.label_target, lr_schedule=a.lr_schedule,
                      ignore_soft=tuple(a.ignore_soft) if a.ignore_soft else None,
                      confidence_weight=a.confidence_weight, augment=not a.no_augment,
                      workers=a.train_workers, seed=a.seed, device=a.device,

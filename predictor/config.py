@@ -36,6 +36,7 @@ class TrainConfig:
     epochs: int = 60
     batch_size: int = 32
     lr: float = 1e-3
+    lr_schedule: str = "constant"  # constant (the paper) | cosine: down to 5 % of lr over the run's epochs
     weight_decay: float = 0.0
     dice_weight: float = 0.0  # loss = BCE + dice_weight * soft dice (paper: not stated)
     max_steps: int | None = None  # stop after this many optimiser steps in all
@@ -79,6 +80,7 @@ class TrainConfig:
         return plain_dict(self)
 
 
+LR_SCHEDULES = ("constant", "cosine")
 LABEL_TARGETS = ("hard", "soft")
 _POSITIVE_INT = ("epochs", "batch_size", "height", "width")
 _NON_NEGATIVE_INT = ("val_gap", "workers", "seed", "precise_bn")
@@ -122,6 +124,8 @@ def _validate(cfg: TrainConfig) -> None:
     if not 0 < cfg.threshold < 1:
         raise ConfigError(f"threshold: must lie in (0, 1), got {cfg.threshold}")
     check_device("device", cfg.device)
+    if cfg.lr_schedule not in LR_SCHEDULES:
+        raise ConfigError(f"lr_schedule: must be one of {', '.join(LR_SCHEDULES)}, got {cfg.lr_schedule!r}")
     if cfg.label_target not in LABEL_TARGETS:
         raise ConfigError(f"label_target: must be one of {', '.join(LABEL_TARGETS)}, got {cfg.label_target!r}")
     if cfg.ignore_soft is not None:

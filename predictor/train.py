@@ -40,6 +40,15 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(core_device.resolve_device(name, core_device.cuda_count(torch), "device"))
 
 
+def scheduled_lr(base: float, step: int, total: int, schedule: str, floor: float = 0.05) -> float:
+    """The learning rate at optimiser step ``step`` of ``total``: ``base`` throughout
+    (constant), or a half cosine from ``base`` down to ``floor * base`` at the last step."""
+    if schedule == "constant" or total <= 1:
+        return base
+    t = min(max(step / (total - 1), 0.0), 1.0)
+    return base * (floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * t)))
+
+
 def dice_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1.0,
               weight: torch.Tensor | None = None) -> torch.Tensor:
     p = torch.sigmoid(logits).flatten(1)
@@ -248,6 +257,10 @@ def train(config: TrainConfig, *, progress: bool = True,
     val_loader = DataLoader(val_ds, batch_size=config.batch_size, shuffle=False,
                             num_workers=config.workers, pin_memory=pin)
     epochs_run = 0
+    per_epoch = len(train_ds) // config.batch_size if len(train_ds) > config.batch_size else 1
+    total_steps = config.epochs * max(per_epoch, 1)
+    if config.max_steps is not None:
+        total_steps = min(total_steps, config.max_steps)
     for epoch in range(start_epoch, config.epochs):
         if config.max_steps is not None and global_step >= config.max_steps:
             break
@@ -271,6 +284,8 @@ def train(config: TrainConfig, *, progress: bool = True,
                 raise FloatingPointError(f"training loss is {float(loss)} at step {global_step}; lower --lr")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            for group in optimizer.param_groups:  # from the step count: a resumed run goes on alike
+                group["lr"] = scheduled_lr(config.lr, global_step, total_steps, config.lr_schedule)
             optimizer.step()
             global_step += 1
             step_losses.append(loss.item())

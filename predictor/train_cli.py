@@ -13,7 +13,7 @@ import sys
 # CLI flag -> TrainConfig field
 _FIELDS = {
     "data": "data", "out": "out", "val_data": "val_data", "arch": "arch", "epochs": "epochs",
-    "batch_size": "batch_size", "lr": "lr", "height": "height", "width": "width",
+    "batch_size": "batch_size", "lr": "lr", "lr_schedule": "lr_schedule", "height": "height", "width": "width",
     "backbone_weights": "backbone_weights", "device": "device", "max_steps": "max_steps",
     "workers": "workers", "seed": "seed", "dice_weight": "dice_weight",
     "val_fraction": "val_fraction", "val_gap": "val_gap", "weight_decay": "weight_decay",
@@ -40,6 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--epochs", type=int, help=f"epochs (default {d.epochs})")
     a("--batch-size", type=int, help=f"batch size (default {d.batch_size})")
     a("--lr", type=float, help=f"Adam learning rate (default {d.lr})")
+    a("--lr-schedule", choices=("constant", "cosine"),
+      help="constant (default, the paper) or cosine: the rate falls to 5 %% of --lr by the last epoch")
     a("--height", type=int, help=f"input height (default {d.height})")
     a("--width", type=int, help=f"input width (default {d.width})")
     a("--backbone-weights", metavar="FILE",

@@ -148,10 +148,33 @@ def test_train_cli_passes_the_label_options(monkeypatch, capsys):
     p = argparse.ArgumentParser()
     train_cli.add_arguments(p)
     args = p.parse_args(["--data", "a", "--out", "r", "--ignore-soft", "0.3", "0.7", "--label-target", "soft",
-                         "--confidence-weight"])
+                         "--confidence-weight", "--lr-schedule", "cosine"])
     assert train_cli.run(args) == 0
     c = seen["config"]
     assert (c.ignore_soft, c.label_target, c.confidence_weight) == ((0.3, 0.7), "soft", True) and c.uses_soft
+    assert c.lr_schedule == "cosine"
     args = p.parse_args(["--data", "a", "--out", "r", "--ignore-soft", "0.8", "0.2"])
     assert train_cli.run(args) == 2
     assert "ignore_soft" in capsys.readouterr().err
+
+
+def test_cosine_schedule_falls_to_five_percent_and_a_run_follows_it(tmp_path):
+    from roadtrace.predictor.checkpoint import load_checkpoint
+    from roadtrace.predictor.train import scheduled_lr
+
+    assert [scheduled_lr(1e-3, s, 10, "constant") for s in (0, 5, 9)] == [1e-3] * 3
+    cos = [scheduled_lr(1e-3, s, 10, "cosine") for s in range(10)]
+    assert cos[0] == pytest.approx(1e-3) and cos[-1] == pytest.approx(5e-5)
+    assert all(a > b for a, b in zip(cos, cos[1:]))  # falls at every step
+    assert cos[5] == pytest.approx(1e-3 * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * 5 / 9))))
+    with pytest.raises(ConfigError, match="lr_schedule"):
+        TrainConfig(data=("x",), lr_schedule="step")
+    # a run: the optimiser's rate after the last step is the schedule's last value
+    dirs = make_dataset(tmp_path, n_seqs=2, n_frames=4)
+    cfg = TrainConfig(data=tuple(str(d) for d in dirs), out=str(tmp_path / "run"), epochs=2,
+                      lr_schedule="cosine", augment=False, **dict(TINY, precise_bn=0))
+    summary = train(cfg, progress=False, log=lambda m: None)
+    steps = summary["global_step"] if "global_step" in summary else summary["history"][-1]["global_step"]
+    lr_last = load_checkpoint(tmp_path / "run" / "last.pt")["optimizer"]["param_groups"][0]["lr"]
+    assert steps >= 2 and lr_last == pytest.approx(scheduled_lr(cfg.lr, steps - 1, steps, "cosine"))
+    assert lr_last < 0.5 * cfg.lr
