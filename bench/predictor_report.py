@@ -155,7 +155,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a("--precise-bn", type=int, default=demo.TRAIN_SETTINGS["precise_bn"])
     a("--lr", type=float, default=None, help="Adam learning rate (default TrainConfig's)")
     a("--lr-schedule", choices=("constant", "cosine"), default="constant",
-      help="constant (default) or cosine over the first stage's epochs")
+      help="constant (default) or cosine (a staged --epochs N,M re-plans it over each stage's total)")
     a("--label-target", choices=("hard", "soft"), default="hard")
     a("--ignore-soft", type=float, nargs=2, metavar=("LO", "HI"), default=None)
     a("--confidence-weight", action="store_true")
