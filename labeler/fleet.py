@@ -304,7 +304,7 @@ class LabelWorker:
         carried within the call, never between calls); per frame (mask, soft) or its error."""
         spec = RunSpec(source="", seq=None, overrides={}, components=tuple(components), crf=crf)
         labeler = self._make(spec)(config)
-        k = int(getattr(config, "accumulate_frames", 0) or 0)
+        k = config.accumulate_frames
         out = []
         for i, f in enumerate(frames):
             try:

@@ -263,18 +263,13 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
         except FrameError as e:
             raise _retag(e, p) from None
 
-    def _label(self, session, call: _Call, msg, i: int, context, frames=None):
-        """Frame ``i``'s result.  ``frames``: a _Frames of the call's decoded frames (decoded
-        once, the frames after ``i`` its future when the call accumulates)."""
+    def _label(self, session, frames: "_Frames", i: int, context):
+        """Frame ``i``'s result; ``frames`` decodes it (once) and gives its future."""
         t0 = time.perf_counter()
+        msg, call = frames.messages[i], frames.call
         res = pb.FrameResult(name=msg.name, index=i)
-        decoded = getattr(session, "frame_of", None)  # a session that decoded the call already
-        future = None
         try:
-            if frames is not None:
-                frame, future = frames.get(i), frames.future(i)
-            else:
-                frame = decoded(i) if decoded is not None else self._frame(call, msg, i)
+            frame, future = frames.get(i), frames.future(i)
         except InputError as e:
             res.status = (pb.FRAME_STATUS_RESOURCE_EXHAUSTED if isinstance(e, TooLarge)
                           else pb.FRAME_STATUS_INVALID_ARGUMENT)
@@ -323,13 +318,14 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
                 batch = contextlib.nullcontext(self.ray.replay(self, call, request.frames))
             else:
                 batch = self._session(call.cfg, context)
-            k = call.cfg.accumulate_frames
             with batch as session:
-                on_ray = hasattr(session, "frame_of")  # Ray labels the call, futures included, itself
-                frames = _Frames(self, call, k, dict(enumerate(request.frames))) if k and not on_ray else None
-                for i, msg in enumerate(request.frames):
+                # Ray decoded the call and labels it, futures included, itself
+                decode = getattr(session, "frame_of", None)
+                frames = _Frames(self, call, dict(enumerate(request.frames)),
+                                 0 if decode else call.cfg.accumulate_frames, decode)
+                for i in range(len(request.frames)):
                     check_deadline(context, f"frames[{i}]")
-                    out.results.append(self._label(session, call, msg, i, context, frames))
+                    out.results.append(frames.answer(session, i, context))
             return out
 
     def AutolabelStream(self, request_iterator, context):
@@ -351,16 +347,13 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
             with self._session(call.cfg, context) as session:
                 # accumulating: frame i is answered once the k frames after it have arrived
                 # (or the stream ended), so each label sees its future, as in a recorded run
-                pending = _Frames(self, call, k, {})
+                pending = _Frames(self, call, {}, k)
                 for i, msg in enumerate(request_iterator):
                     if not context.is_active():  # cancelled: stop pulling frames
                         return
                     if msg.WhichOneof("part") != "frame":
                         context.abort(grpc.StatusCode.INVALID_ARGUMENT,
                                       f"messages[{i + 1}]: expected a frame, got {msg.WhichOneof('part')}")
-                    if not k:
-                        yield slot.out(self._label(session, call, msg.frame, i, context))
-                        continue
                     pending.messages[i] = msg.frame
                     if i - k >= 0:
                         yield slot.out(pending.answer(session, i - k, context))
@@ -371,18 +364,21 @@ class AutolabelServicer(pb_grpc.AutolabelServicer):
 
 
 class _Frames:
-    """A call's frame messages by index, each decoded once; ``future(i)``: the decoded frames
-    i+1..i+k that are valid (a malformed one is reported as its own frame's failure and left
-    out of the others' futures)."""
+    """A call's frame messages by index, each decoded once (by ``decode(i)`` when given: Ray's
+    replay decoded them already); ``future(i)``: None when the call does not accumulate (k = 0),
+    else the decoded frames i+1..i+k that are valid (a malformed one is reported as its own
+    frame's failure and left out of the others' futures)."""
 
-    def __init__(self, servicer: "AutolabelServicer", call: _Call, k: int, messages: dict):
-        self.servicer, self.call, self.k, self.messages = servicer, call, int(k), messages
+    def __init__(self, servicer: "AutolabelServicer", call: _Call, messages: dict, k: int = 0,
+                 decode: Callable[[int], Frame] | None = None):
+        self.servicer, self.call, self.messages, self.k = servicer, call, messages, int(k)
+        self._decode = decode or (lambda i: servicer._frame(call, self.messages[i], i))
         self._decoded: dict = {}
 
     def get(self, i: int) -> Frame:
         if i not in self._decoded:
             try:
-                self._decoded[i] = self.servicer._frame(self.call, self.messages[i], i)
+                self._decoded[i] = self._decode(i)
             except InputError as e:
                 self._decoded[i] = e
         f = self._decoded[i]
@@ -390,7 +386,9 @@ class _Frames:
             raise f
         return f
 
-    def future(self, i: int) -> list[Frame]:
+    def future(self, i: int) -> list[Frame] | None:
+        if not self.k:
+            return None
         out = []
         for j in range(i + 1, i + 1 + self.k):
             if j not in self.messages:
@@ -402,8 +400,8 @@ class _Frames:
         return out
 
     def answer(self, session, i: int, context):
-        """Frame i's result (a stream's), then its message and decoded frame are let go."""
-        res = self.servicer._label(session, self.call, self.messages[i], i, context, self)
+        """Frame i's result, then its message and decoded frame are let go."""
+        res = self.servicer._label(session, self, i, context)
         del self.messages[i]
         self._decoded.pop(i, None)
         return res

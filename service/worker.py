@@ -81,8 +81,8 @@ def _worker_main(conn, factory) -> None:
                 pipeline = factory.build(msg[1], state)
                 conn.send(("ok",))
             elif kind == "label":
-                future = msg[2] if len(msg) > 2 else None
-                labels = pipeline.label(msg[1]) if future is None else pipeline.label(msg[1], future=future)
+                _, frame, future = msg
+                labels = pipeline.label(frame) if future is None else pipeline.label(frame, future=future)
                 conn.send(("ok", np.asarray(labels.mask), np.asarray(labels.soft)))
             elif kind == "end":
                 pipeline = None
@@ -176,7 +176,7 @@ class _Session:
     def label(self, frame, what: str, future=None):
         """(mask, soft) of a frame; FrameError / PipelineFailed for a failed frame.  ``future``:
         the frames after it (accumulated lidar labels, ``accumulate_frames``)."""
-        reply = self._ask(("label", frame) if future is None else ("label", frame, list(future)), what)
+        reply = self._ask(("label", frame, future), what)
         if reply[0] == "ok":
             return reply[1], reply[2]
         if reply[0] == "frame_error":
