@@ -67,6 +67,9 @@ def test_idle_streams_neither_starve_the_server_nor_live_forever(segmenter):
         assert sorted(c.name for c in codes) == ["CANCELLED"] * 4 + ["RESOURCE_EXHAUSTED"] * 4
         assert time.monotonic() - t0 < 10.0  # 1 s idle limit; far below the 30 s the streams asked
         servicer = running.servicers[SEG]
+        deadline = time.monotonic() + 5  # the client sees CANCELLED before the handler's own exit
+        while servicer.stats["streams"] and time.monotonic() < deadline:
+            time.sleep(0.05)
         assert servicer.stats["streams"] == 0
     finally:
         release.set()
