@@ -160,7 +160,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a("--ignore-soft", type=float, nargs=2, metavar=("LO", "HI"), default=None)
     a("--confidence-weight", action="store_true")
     a("--no-augment", action="store_true")
-    a("--backbone-weights", default=None, metavar="FILE", help="local ImageNet backbone weights (TrainConfig)")
+    a("--backbone-weights", default=None, metavar="FILE", help="local ImageNet backbone weights, or 'packaged' (TrainConfig)")
     a("--device", default="auto", help="auto | cpu | cuda | cuda:N (default auto)")
     a("--train-workers", type=int, default=2, help="data-loader processes (default 2)")
     a("--seed", type=int, default=0)

@@ -31,7 +31,7 @@ class TrainConfig:
     val_gap: int = 10  # single DIR only: frames dropped between the train and val blocks
     # --- model (paper) ----------------------------------------------------------------------
     arch: str = "deeplabv3_resnet50"
-    backbone_weights: str | None = None  # local ImageNet backbone or segmentation weights
+    backbone_weights: str | None = None  # local ImageNet backbone or segmentation weights, or "packaged"
     # --- optimisation (paper: Adam, batch 32, 60 epochs, lr 1e-3) ---------------------------
     epochs: int = 60
     batch_size: int = 32
@@ -91,12 +91,15 @@ def _is_int(v) -> bool:
 
 
 def _validate(cfg: TrainConfig) -> None:
-    from .models import ARCHS  # local import: models imports torch
+    from .models import ARCHS, PACKAGED, has_packaged_weights  # local import: models imports torch
 
     if not cfg.data:
         raise ConfigError("data: at least one autolabel directory is required")
     if cfg.arch not in ARCHS:
         raise ConfigError(f"arch: unknown architecture {cfg.arch!r} (known: {', '.join(ARCHS)})")
+    if cfg.backbone_weights == PACKAGED and not has_packaged_weights(cfg.arch):
+        raise ConfigError(f"backbone_weights: 'packaged' needs an arch whose backbone weights ship in a "
+                          f"package (efficientnet_lite0 archs), not {cfg.arch}; pass a local file")
     for name in _POSITIVE_INT:
         v = getattr(cfg, name)
         if not _is_int(v) or v <= 0:

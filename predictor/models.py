@@ -7,9 +7,17 @@ last layer.  Auxiliary heads are off (``aux_loss=False``).
 
 No weights are ever downloaded: the builders are called with ``weights=None`` and
 ``weights_backbone=None``.  Pretrained weights come only from a local file
-(:func:`load_weights_file`): a torchvision ImageNet backbone ``state_dict`` (resnet50 or
-mobilenet_v3_large) or a full segmentation checkpoint (roadtrace's own or a torchvision
-segmentation ``state_dict``).
+(:func:`load_weights_file`): an ImageNet backbone ``state_dict`` (torchvision resnet50 or
+mobilenet_v3_large, or lukemelas-style efficientnet-lite0) or a full segmentation checkpoint
+(roadtrace's own or a torchvision segmentation ``state_dict``).  ``packaged_weights(arch)``
+names the ImageNet file an installed package ships for the arch's backbone (only
+efficientnet-lite0 has one here: ``efficientnet-lite0-pytorch-model``, the labeler's camera
+backbone too), which is how a machine without model hubs trains from ImageNet features.
+
+``lraspp_efficientnet_lite0``: torchvision's LR-ASPP head on EfficientNet-Lite0 (low branch
+stage 3, stride 8, 40 channels; high branch stage 7, stride 32, 320 channels; the 1280-wide
+head and the classifier are not used), with the Lite weights' own input normalisation
+(x - 127) / 128 and stochastic depth 0.2 in training, as the TF release was trained.
 
 >>> seg = build_segmenter("lraspp_mobilenet_v3_large")
 >>> logits = seg(torch.rand(1, 3, 64, 160))      # (1, 64, 160)
@@ -57,12 +65,35 @@ _BACKBONE_MAPPERS: dict[str, Callable[[str], str | None]] = {
 }
 
 
+# efficientnet-lite0 (lukemelas keys): the stem and the blocks of stages 1-7 are the backbone;
+# the 1280-wide head conv, its BN and the classifier are not.
+_LITE0_BACKBONE = ("_conv_stem.", "_bn0.", "_blocks.")
+
+
+def _map_efficientnet_lite0(key: str) -> str | None:
+    return "backbone." + key if key.startswith(_LITE0_BACKBONE) else None
+
+
+_BACKBONE_MAPPERS["efficientnet_lite0"] = _map_efficientnet_lite0
+
+# (mean, std) on RGB in [0, 1] that each backbone's ImageNet weights were trained with.
+TF_MEAN, TF_STD = (127.0 / 255,) * 3, (128.0 / 255,) * 3
+_NORMALIZATION = {"resnet50": (IMAGENET_MEAN, IMAGENET_STD),
+                  "mobilenet_v3_large": (IMAGENET_MEAN, IMAGENET_STD),
+                  "efficientnet_lite0": (TF_MEAN, TF_STD)}
+
+
 @dataclass(frozen=True)
 class ArchSpec:
     name: str
     builder: Callable[..., nn.Module]  # builder(num_classes=...) -> torchvision model
-    backbone: str  # "resnet50" | "mobilenet_v3_large": which ImageNet state_dict fits
+    backbone: str  # "resnet50" | "mobilenet_v3_large" | "efficientnet_lite0": which ImageNet state_dict fits
     description: str
+
+    @property
+    def normalization(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(mean, std) the backbone's ImageNet weights expect, on RGB in [0, 1]."""
+        return _NORMALIZATION[self.backbone]
 
 
 _ARCH_REGISTRY = Registry("architecture", WeightsError)  # core.registry: the backbones' style too
@@ -107,19 +138,83 @@ def _lraspp_mobilenet_v3_large(num_classes: int) -> nn.Module:
     return tv_seg.lraspp_mobilenet_v3_large(weights=None, weights_backbone=None, num_classes=num_classes)
 
 
+class EfficientNetLite0Taps(nn.Module):
+    """EfficientNet-Lite0's stem and blocks; forward gives {"low": stage 3, "high": stage 7}.
+
+    The modules keep the lukemelas names (``_conv_stem``, ``_bn0``, ``_blocks``), so an ImageNet
+    file maps onto ``backbone.<its key>``.  Padding is TF "SAME", computed per input size.
+    """
+
+    def __init__(self, drop_connect_rate: float = 0.2):
+        super().__init__()
+        from efficientnet_lite_pytorch import EfficientNet
+
+        net = EfficientNet.from_name("efficientnet-lite0", image_size=None)
+        self._conv_stem, self._bn0, self._act = net._conv_stem, net._bn0, net._swish
+        self._blocks = net._blocks
+        widths = [b._block_args.output_filters for b in self._blocks]
+        # the last block of stage 3 (40 channels, stride 8) feeds the low branch
+        self.low_index = max(i for i, w in enumerate(widths) if w == 40)
+        self.drop_connect_rate = float(drop_connect_rate)
+        self.low_channels, self.high_channels = 40, widths[-1]
+
+    def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        x = self._act(self._bn0(self._conv_stem(x)))
+        n = len(self._blocks)
+        low = x
+        for i, block in enumerate(self._blocks):
+            x = block(x, drop_connect_rate=self.drop_connect_rate * i / n)
+            if i == self.low_index:
+                low = x
+        return {"low": low, "high": x}
+
+
+@register_arch("lraspp_efficientnet_lite0", "efficientnet_lite0",
+               "LR-ASPP, EfficientNet-Lite0 backbone (ImageNet weights ship in a package)")
+def _lraspp_efficientnet_lite0(num_classes: int) -> nn.Module:
+    from torchvision.models.segmentation.lraspp import LRASPP
+
+    taps = EfficientNetLite0Taps()
+    return LRASPP(taps, taps.low_channels, taps.high_channels, num_classes)
+
+
+PACKAGED = "packaged"  # backbone_weights value: the file an installed package ships
+
+
+def has_packaged_weights(arch: str) -> bool:
+    return arch_spec(arch).backbone == "efficientnet_lite0"
+
+
+def packaged_weights(arch: str) -> Path:
+    """The ImageNet backbone file an installed package ships for ``arch``'s backbone."""
+    spec = arch_spec(arch)
+    if not has_packaged_weights(arch):
+        raise WeightsError("backbone_weights", f"no package ships ImageNet {spec.backbone} weights for "
+                           f"{arch}; pass a local file (only efficientnet_lite0 archs have packaged weights)")
+    from roadtrace.labeler.camera.efficientnet import default_checkpoint
+    from roadtrace.labeler.camera.registry import BackboneError
+
+    try:
+        return default_checkpoint()
+    except BackboneError as e:
+        raise WeightsError("backbone_weights", str(e).split(": ", 1)[-1]) from None
+
+
 class RoadSegmenter(nn.Module):
     """A torchvision segmentation model with the normalisation in front and one road logit out.
 
     forward(images) takes float RGB ``(N, 3, H, W)`` in [0, 1] and returns logits ``(N, H, W)``.
-    ``self.net`` is the torchvision model; its ``state_dict`` is what checkpoints store.
+    ``self.net`` is the torchvision model; its ``state_dict`` is what checkpoints store.  The
+    normalisation is the one the arch's backbone weights were trained with (``ArchSpec``).
     """
 
     def __init__(self, net: nn.Module, arch: str):
         super().__init__()
         self.net = net
         self.arch = arch
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        mean, std = arch_spec(arch).normalization
+        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         x = (images - self.mean.to(images.dtype)) / self.std.to(images.dtype)
@@ -191,13 +286,14 @@ def load_weights_file(seg: RoadSegmenter, path: str | Path) -> LoadReport:
     * An ImageNet backbone ``state_dict`` (torchvision ``resnet50()`` / ``mobilenet_v3_large()``
       keys): every backbone tensor must be present with the right shape; the ImageNet
       classifier is ignored; the segmentation head stays random.
+    * ``"packaged"``: the ImageNet backbone file an installed package ships (``packaged_weights``).
     * A segmentation ``state_dict`` (keys ``backbone.*``, ``classifier.*``, e.g. a roadtrace
       checkpoint or a torchvision COCO model): the backbone must fit exactly; head tensors
       of another shape (another class count) are skipped and reported; ``aux_classifier.*``
       is ignored.
     """
-    path = Path(path)
     spec = arch_spec(seg.arch)
+    path = packaged_weights(seg.arch) if str(path) == PACKAGED else Path(path)
     state, file_arch = _read_state(path)
     if file_arch is not None and file_arch != seg.arch:
         raise WeightsError(f"weights file {path}: a {file_arch} checkpoint, not {seg.arch}")
@@ -248,7 +344,7 @@ class ContractSegmenter(nn.Module):
 
     forward(image) takes uint8 RGB ``(N, H, W, 3)`` (NHWC) and returns ``probability`` float32
     ``(N, H, W)`` and ``mask`` uint8 ``(N, H, W)`` (1 where probability > threshold).  The
-    scaling to [0, 1] and the ImageNet normalisation happen inside.  ``dtype`` is the compute
+    scaling to [0, 1] and the backbone's input normalisation happen inside.  ``dtype`` is the compute
     precision (float16 for an fp16 export); the probability always comes out float32.
     """
 

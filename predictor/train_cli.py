@@ -45,8 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--height", type=int, help=f"input height (default {d.height})")
     a("--width", type=int, help=f"input width (default {d.width})")
     a("--backbone-weights", metavar="FILE",
-      help="local weights: a torchvision resnet50 / mobilenet_v3_large ImageNet state_dict, or a "
-           "segmentation checkpoint")
+      help="local weights: a torchvision resnet50 / mobilenet_v3_large or an efficientnet-lite0 ImageNet "
+           "state_dict, or a segmentation checkpoint; 'packaged': the ImageNet file an installed package "
+           "ships (efficientnet_lite0 archs)")
     a("--device", help="auto | cpu | cuda | cuda:N (default auto)")
     a("--max-steps", type=int, help="stop after this many optimiser steps in all")
     a("--workers", type=int, help=f"data-loader processes (default {d.workers})")
