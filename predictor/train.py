@@ -148,7 +148,9 @@ def recalibrate_batchnorm(seg: RoadSegmenter, loader: DataLoader, device: torch.
     """Re-estimate every BatchNorm's running mean/var as the plain average over ``batches``
     training batches ("precise BN").  MobileNetV3's BatchNorm momentum is 0.01, so after a
     short run its running statistics still sit near their initial values and the eval-mode
-    model is poor; this fixes the statistics without touching a weight.  Returns batches used."""
+    model is poor; this fixes the statistics without touching a weight.  Returns batches used.
+    Only the BatchNorms run in training mode: dropout and stochastic depth stay off, so the
+    statistics are those of the network that predicts."""
     bns = [m for m in seg.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
     if not bns or batches <= 0:
         return 0
@@ -156,7 +158,9 @@ def recalibrate_batchnorm(seg: RoadSegmenter, loader: DataLoader, device: torch.
     for m in bns:
         m.reset_running_stats()
         m.momentum = None  # cumulative moving average
-    seg.train()
+    seg.eval()
+    for m in bns:
+        m.train()
     used = 0
     try:
         for batch in loader:

@@ -311,3 +311,19 @@ def test_train_cli_through_roadtrace(run, tmp_path, capsys):
                  "--height", "64", "--width", "160"]) == 2
     assert "manifest.json" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_precise_bn_measures_the_network_that_predicts_without_dropout():
+    """The recalibrated statistics are those of eval mode: dropout (DeepLabv3's head) and
+    stochastic depth (EfficientNet-Lite0) must be off while BatchNorm counts."""
+    from roadtrace.predictor.train import recalibrate_batchnorm
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Dropout(0.5), torch.nn.BatchNorm2d(3))
+    batches = [{"image": torch.randn(8, 3, 16, 16) * 2.0 + 1.0} for _ in range(6)]
+    assert recalibrate_batchnorm(net, batches, torch.device("cpu"), 6) == 6
+    x = torch.cat([b["image"] for b in batches])
+    bn = net[1]
+    torch.testing.assert_close(bn.running_mean, x.mean(dim=(0, 2, 3)), atol=0.05, rtol=0)
+    # with dropout on, the variance would come out ~2.5x too large (x2 scaling of the kept half)
+    torch.testing.assert_close(bn.running_var, x.var(dim=(0, 2, 3)), atol=0.25, rtol=0)
