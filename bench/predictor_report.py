@@ -157,6 +157,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a("--lr-schedule", choices=("constant", "cosine"), default="constant",
       help="constant (default) or cosine (a staged --epochs N,M re-plans it over each stage's total)")
     a("--label-target", choices=("hard", "soft"), default="hard")
+    a("--ema-decay", type=float, default=None, help="score a moving average of the weights (TrainConfig)")
     a("--ignore-soft", type=float, nargs=2, metavar=("LO", "HI"), default=None)
     a("--confidence-weight", action="store_true")
     a("--no-augment", action="store_true")
@@ -175,6 +176,8 @@ def run_name(a) -> str:
         parts.append(a.lr_schedule)
     if a.label_target != "hard":
         parts.append(a.label_target)
+    if a.ema_decay is not None:
+        parts.append(f"ema{a.ema_decay:g}")
     if a.ignore_soft:
         parts.append(f"ign{a.ignore_soft[0]:g}-{a.ignore_soft[1]:g}")
     if a.confidence_weight:
@@ -230,7 +233,7 @@ def main(argv=None) -> int:
                      ignore_soft=tuple(a.ignore_soft) if a.ignore_soft else None,
                      confidence_weight=a.confidence_weight, augment=not a.no_augment,
                      workers=a.train_workers, seed=a.seed, device=a.device,
-                     backbone_weights=a.backbone_weights)
+                     backbone_weights=a.backbone_weights, ema_decay=a.ema_decay)
     if a.lr is not None:
         overrides["lr"] = a.lr
     config = TrainConfig(**overrides)

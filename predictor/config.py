@@ -45,6 +45,10 @@ class TrainConfig:
     ignore_soft: tuple[float, float] | None = None  # (lo, hi): no loss where lo < soft label < hi
     confidence_weight: bool = False  # weight each pixel's loss by |2 x soft label - 1|
     precise_bn: int = 0  # >0: re-estimate BatchNorm statistics on this many batches per epoch
+    # None: the weights of the last step are the model.  d in (0, 1): an exponential moving
+    # average of the weights (w_ema <- d w_ema + (1 - d) w after every step) is what is
+    # validated and saved (best.pt, last.pt); the raw weights go on training (last.pt keeps both).
+    ema_decay: float | None = None
     # --- input (paper: 1224x400) ------------------------------------------------------------
     height: int = 400
     width: int = 1224
@@ -127,6 +131,9 @@ def _validate(cfg: TrainConfig) -> None:
     if not 0 < cfg.threshold < 1:
         raise ConfigError(f"threshold: must lie in (0, 1), got {cfg.threshold}")
     check_device("device", cfg.device)
+    if cfg.ema_decay is not None and (isinstance(cfg.ema_decay, bool) or not isinstance(cfg.ema_decay, (int, float))
+                                      or not 0 < cfg.ema_decay < 1):
+        raise ConfigError(f"ema_decay: must lie in (0, 1) or be null, got {cfg.ema_decay!r}")
     if cfg.lr_schedule not in LR_SCHEDULES:
         raise ConfigError(f"lr_schedule: must be one of {', '.join(LR_SCHEDULES)}, got {cfg.lr_schedule!r}")
     if cfg.label_target not in LABEL_TARGETS:

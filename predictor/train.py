@@ -11,6 +11,7 @@ RUN_DIR/history.json (per-epoch metrics and per-step losses), RUN_DIR/config.jso
 """
 from __future__ import annotations
 
+import copy
 import math
 import random
 import sys
@@ -185,6 +186,16 @@ def resume_config(run_dir: str | Path) -> dict[str, Any]:
     return dict(ckpt["config"])
 
 
+@torch.no_grad()
+def ema_update(ema: torch.nn.Module, model: torch.nn.Module, decay: float) -> None:
+    """w_ema <- decay w_ema + (1 - decay) w for every parameter; buffers (BatchNorm
+    statistics) are copied, to be re-estimated by precise BN when it is on."""
+    for e, p in zip(ema.parameters(), model.parameters()):
+        e.lerp_(p.detach(), 1.0 - decay)
+    for e, b in zip(ema.buffers(), model.buffers()):
+        e.copy_(b)
+
+
 def _seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % (2**32))
@@ -222,6 +233,7 @@ def train(config: TrainConfig, *, progress: bool = True,
     validated_on = [d.trained_on(frames=len(f)) for d, f in split.val]
 
     seg = build_segmenter(config.arch)
+    ema: RoadSegmenter | None = None
     optimizer = torch.optim.Adam(seg.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     start_epoch, global_step, best_metric, history = 0, 0, -math.inf, []
     if config.resume:
@@ -234,7 +246,10 @@ def train(config: TrainConfig, *, progress: bool = True,
                 f"resume: {last_path} is {ckpt['arch']} at {size['height']}x{size['width']}, "
                 f"not {config.arch} at {config.height}x{config.width}"
             )
-        seg.net.load_state_dict(ckpt["state_dict"])
+        seg.net.load_state_dict(ckpt.get("train_state_dict", ckpt["state_dict"]))
+        if config.ema_decay is not None:
+            ema = copy.deepcopy(seg)
+            ema.net.load_state_dict(ckpt["state_dict"])  # the average, when the run kept one
         if "optimizer" not in ckpt:
             raise CheckpointError(f"resume: {last_path} has no optimizer state")
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -249,7 +264,11 @@ def train(config: TrainConfig, *, progress: bool = True,
         report = load_weights_file(seg, config.backbone_weights)
         log(f"loaded {report.kind} weights from {config.backbone_weights}: {report.loaded} tensors"
             + (f", {len(report.skipped)} head tensors of another shape left random" if report.skipped else ""))
+    if config.ema_decay is not None and ema is None:
+        ema = copy.deepcopy(seg)  # starts from the initial (or loaded) weights
     seg.to(device)
+    if ema is not None:
+        ema.to(device)
     for state in optimizer.state.values():  # optimiser moments follow the model's device
         for k, v in state.items():
             if isinstance(v, torch.Tensor) and k != "step":
@@ -291,15 +310,18 @@ def train(config: TrainConfig, *, progress: bool = True,
             for group in optimizer.param_groups:  # from the step count: a resumed run goes on alike
                 group["lr"] = scheduled_lr(config.lr, global_step, total_steps, config.lr_schedule)
             optimizer.step()
+            if ema is not None:
+                ema_update(ema, seg, config.ema_decay)
             global_step += 1
             step_losses.append(loss.item())
             bar.set_postfix(loss=f"{step_losses[-1]:.4f}")
             if config.max_steps is not None and global_step >= config.max_steps:
                 break
         bar.close()
+        model = seg if ema is None else ema  # what is validated and saved
         if config.precise_bn:
-            recalibrate_batchnorm(seg, loader, device, config.precise_bn)
-        metrics = evaluate(seg, val_loader, device, config.threshold, config.dice_weight, progress)
+            recalibrate_batchnorm(model, loader, device, config.precise_bn)
+        metrics = evaluate(model, val_loader, device, config.threshold, config.dice_weight, progress)
         metrics["train_loss"] = float(np.mean(step_losses)) if step_losses else None
         entry = {"epoch": epoch, "steps": len(step_losses), "global_step": global_step,
                  "lr": optimizer.param_groups[0]["lr"], "time_s": round(time.time() - t0, 3),
@@ -311,10 +333,12 @@ def train(config: TrainConfig, *, progress: bool = True,
         common = dict(config=config.to_dict(), epoch=epoch, metrics=metrics, trained_on=trained_on,
                       input_size=(config.height, config.width))
         if improved:
-            save_checkpoint(best_path, make_checkpoint(seg, **common, extra={"validated_on": validated_on}))
-        save_checkpoint(last_path, make_checkpoint(seg, **common, extra={
+            save_checkpoint(best_path, make_checkpoint(model, **common, extra={"validated_on": validated_on}))
+        raw = {} if ema is None else {"train_state_dict": {k: v.detach().cpu().clone()
+                                                           for k, v in seg.net.state_dict().items()}}
+        save_checkpoint(last_path, make_checkpoint(model, **common, extra={
             "validated_on": validated_on, "optimizer": optimizer.state_dict(), "history": history,
-            "best_metric": best_metric, "global_step": global_step}))
+            "best_metric": best_metric, "global_step": global_step, **raw}))
         _write_history(run_dir, config, split.description, history)
         epochs_run += 1
         log(f"epoch {epoch + 1}/{config.epochs}: train loss {metrics['train_loss'] if metrics['train_loss'] is not None else float('nan'):.4f}, "

@@ -18,7 +18,7 @@ _FIELDS = {
     "workers": "workers", "seed": "seed", "dice_weight": "dice_weight",
     "val_fraction": "val_fraction", "val_gap": "val_gap", "weight_decay": "weight_decay",
     "threshold": "threshold", "precise_bn": "precise_bn", "label_target": "label_target",
-    "ignore_soft": "ignore_soft",
+    "ignore_soft": "ignore_soft", "ema_decay": "ema_decay",
 }
 
 
@@ -59,6 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--threshold", type=float, help="road probability threshold (default 0.5)")
     a("--precise-bn", type=int, metavar="N",
       help="after each epoch re-estimate BatchNorm statistics on N training batches (default 0: off)")
+    a("--ema-decay", type=float, metavar="D",
+      help="validate and save an exponential moving average of the weights (D per step, e.g. 0.9; default off)")
     a("--label-target", choices=("hard", "soft"),
       help="BCE target: the binary autolabel (hard, default) or the fused soft label (soft/)")
     a("--ignore-soft", type=float, nargs=2, metavar=("LO", "HI"),

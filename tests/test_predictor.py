@@ -327,3 +327,45 @@ def test_precise_bn_measures_the_network_that_predicts_without_dropout():
     torch.testing.assert_close(bn.running_mean, x.mean(dim=(0, 2, 3)), atol=0.05, rtol=0)
     # with dropout on, the variance would come out ~2.5x too large (x2 scaling of the kept half)
     torch.testing.assert_close(bn.running_var, x.var(dim=(0, 2, 3)), atol=0.25, rtol=0)
+
+
+def test_ema_update_is_the_moving_average_and_copies_buffers():
+    from roadtrace.predictor.train import ema_update
+
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 1), torch.nn.BatchNorm2d(4))
+    ema = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 1), torch.nn.BatchNorm2d(4))
+    model[1].running_mean.fill_(3.0)
+    e0, w = ema[0].weight.detach().clone(), model[0].weight.detach().clone()
+    ema_update(ema, model, 0.75)
+    torch.testing.assert_close(ema[0].weight, 0.75 * e0 + 0.25 * w)
+    torch.testing.assert_close(ema[1].running_mean, torch.full((4,), 3.0))
+    with pytest.raises(ConfigError, match="ema_decay"):
+        TrainConfig(data=("d",), ema_decay=1.0)
+
+
+def test_training_with_ema_validates_and_saves_the_average_and_resumes_the_raw_weights(tmp_path):
+    from torch.utils.data import DataLoader
+
+    from roadtrace.predictor.train import evaluate
+
+    dirs = make_dataset(tmp_path, n_seqs=2, n_frames=10)
+    cfg = TrainConfig(data=tuple(str(d) for d in dirs), out=str(tmp_path / "run"), epochs=2, ema_decay=0.6, **TINY)
+    summary = train(cfg, progress=False, log=lambda m: None)
+    last = load_checkpoint(tmp_path / "run" / "last.pt")
+    raw, avg = last["train_state_dict"], last["state_dict"]
+    key = "classifier.high_classifier.weight"
+    assert not torch.equal(raw[key], avg[key])  # the average is not the last step's weights
+    # the saved average is what was validated: scoring it again gives the recorded IoU
+    seg = model_from_checkpoint(last)
+    held = read_autolabel_dir(dirs[1])  # the last DIR: the validation sequence
+    val = RoadDataset([(held, held.frames)], 64, 160, None)
+    again = evaluate(seg, DataLoader(val, batch_size=4), torch.device("cpu"), 0.5)
+    assert again["val_iou"] == pytest.approx(summary["history"][-1]["val_iou"], abs=1e-9)
+    # a resumed run goes on from the raw weights (its first step moves them, not the average)
+    summary2 = train(config_for_resume(tmp_path / "run", epochs=3), progress=False, log=lambda m: None)
+    after = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert summary2["epochs_run"] == 1
+    d_raw = (after["train_state_dict"][key] - raw[key]).norm()
+    d_avg = (after["train_state_dict"][key] - avg[key]).norm()
+    assert d_raw < d_avg
