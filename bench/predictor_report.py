@@ -10,8 +10,8 @@ sequences, score autolabel and predictor on the *same* held-out frames of others
    sequence of the demo is the same bytes here.  Training and held-out seeds must differ.
 2. Autolabels all of them with the default configuration (``roadtrace autolabel``, the demo's
    ``autolabel_sequences``) under OUT/labels; a complete autolabel directory is reused.
-3. Trains the embedded arch (LRASPP-MobileNetV3, the demo's settings: batch 8, precise BN on
-   4 batches) on the *training* sequences' autolabels only (``predictor.train.train``) into
+3. Trains the embedded arch (the demo's: LR-ASPP on EfficientNet-Lite0 from its packaged
+   ImageNet weights; batch 8, precise BN on 4 batches) on the *training* sequences' autolabels only (``predictor.train.train``) into
    OUT/runs/RUN.  The held-out autolabel dirs are its validation set, a monitor only: the
    report scores ``last.pt`` (``best.pt`` is picked on held-out ground truth, so it is not
    used).
@@ -146,7 +146,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a("--size", default="1224x400", help="synthetic image WIDTHxHEIGHT (default 1224x400, the demo's)")
     a("--workers", type=int, default=1, help="autolabel worker processes")
     a("--run", default=None, help="run name under OUT/runs (default: from the training options)")
-    a("--arch", default="lraspp_mobilenet_v3_large", help="segmenter (default: the demo's embedded arch)")
+    a("--arch", default=demo.EMBEDDED_ARCH, help=f"segmenter (default {demo.EMBEDDED_ARCH}, the demo's embedded arch)")
     a("--epochs", default="12", help="epochs (default 12, the demo's); N,M,...: train to N, score, "
                                      "continue the same run to M, score again")
     a("--height", type=int, default=200, help="training height (default 200, the demo's)")
@@ -161,7 +161,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a("--ignore-soft", type=float, nargs=2, metavar=("LO", "HI"), default=None)
     a("--confidence-weight", action="store_true")
     a("--no-augment", action="store_true")
-    a("--backbone-weights", default=None, metavar="FILE", help="local ImageNet backbone weights, or 'packaged' (TrainConfig)")
+    a("--backbone-weights", default="auto", metavar="FILE|auto|packaged|none",
+      help="initial backbone weights (default auto: the packaged ImageNet weights when the arch has them)")
     a("--device", default="auto", help="auto | cpu | cuda | cuda:N (default auto)")
     a("--train-workers", type=int, default=2, help="data-loader processes (default 2)")
     a("--seed", type=int, default=0)
@@ -233,7 +234,8 @@ def main(argv=None) -> int:
                      ignore_soft=tuple(a.ignore_soft) if a.ignore_soft else None,
                      confidence_weight=a.confidence_weight, augment=not a.no_augment,
                      workers=a.train_workers, seed=a.seed, device=a.device,
-                     backbone_weights=a.backbone_weights, ema_decay=a.ema_decay)
+                     backbone_weights=demo.backbone_weights_for(a.arch, a.backbone_weights),
+                     ema_decay=a.ema_decay)
     if a.lr is not None:
         overrides["lr"] = a.lr
     config = TrainConfig(**overrides)

@@ -35,6 +35,23 @@ SCENES = {  # name -> (scene, seed); seeds not used for tuning anything
 # The demo's training settings besides arch / epochs / size (TrainConfig fields); the predictor
 # report (bench/predictor_report.py) trains with the same ones.
 TRAIN_SETTINGS = {"batch_size": 8, "precise_bn": 4}
+# The embedded segmenter the demo trains: LR-ASPP on EfficientNet-Lite0, from the ImageNet
+# weights its package ships (the MobileNetV3 archs have none here and train from random weights:
+# 89.5 against 95.3 on the predictor report's held-out frames, docs/camera-tuning.md).
+EMBEDDED_ARCH = "lraspp_efficientnet_lite0"
+
+
+def backbone_weights_for(arch: str, choice: str) -> str | None:
+    """``--backbone-weights`` as TrainConfig takes it: "auto" is "packaged" for an arch whose
+    ImageNet weights ship in a package and no weights (random initialisation) otherwise;
+    "none" is random initialisation; anything else is passed on (a file, or "packaged")."""
+    if choice == "none":
+        return None
+    if choice != "auto":
+        return choice
+    from roadtrace.predictor.models import PACKAGED, has_packaged_weights
+
+    return PACKAGED if has_packaged_weights(arch) else None
 
 
 def synthesize_scenes(data: Path, scenes: dict[str, tuple[str, int, int]], every: float,
@@ -58,7 +75,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=16, help="frames per training sequence (default 16)")
     p.add_argument("--heldout-frames", type=int, default=6, help="frames per held-out sequence (default 6)")
     p.add_argument("--every", type=float, default=6.0, help="metres between frames (default 6)")
-    p.add_argument("--arch", default="lraspp_mobilenet_v3_large", help="segmenter to train")
+    p.add_argument("--arch", default=EMBEDDED_ARCH, help=f"segmenter to train (default {EMBEDDED_ARCH})")
+    p.add_argument("--backbone-weights", default="auto", metavar="FILE|auto|packaged|none",
+                   help="the segmenter's initial backbone weights (default auto: the packaged ImageNet "
+                        "weights when the arch has them, else random)")
     p.add_argument("--epochs", type=int, default=12)
     p.add_argument("--height", type=int, default=200, help="training/inference height (default 200)")
     p.add_argument("--width", type=int, default=612, help="training/inference width (default 612)")
@@ -169,28 +189,36 @@ def run(args) -> int:
                              for name, (scene, seed) in SCENES.items()}, every, size)
     train_names = [n for n in SCENES if not n.startswith("heldout")]
 
-    _step(2, "autolabel the training sequences (no human labels)")
-    autolabel_sequences(data, labels, train_names, args.workers)
+    held_names = [n for n in SCENES if n.startswith("heldout")]
+
+    _step(2, "autolabel every sequence (no human labels)")
+    autolabel_sequences(data, labels, train_names + held_names, args.workers)
 
     _step(3, "ablation (paper Table 1) against the synthetic ground truth")
     tables = {}
     for name in train_names:
         print(_run(["ablation", str(data / name), "--out", str(out / "ablation" / name), "--quiet"]), flush=True)
         tables[name] = json.loads((out / "ablation" / name / "ablation.json").read_text())
-    for name in train_names:
+    for name in train_names + held_names:
         _run(["evaluate", str(labels / name), str(data / name), "--json", str(out / "ablation" / f"{name}-autolabel.json")])
 
+    # The predictor learns from the training sequences' autolabels only.  The held-out
+    # sequences' autolabels are its validation set, a monitor only: the model served is the
+    # last epoch's (last.pt), since best.pt is picked on the held-out ground truth it is scored on.
     _step(4, f"train {args.arch} on the autolabels ({epochs} epochs)")
     run_dir = out / "run"
-    if not (run_dir / "best.pt").is_file():
-        _run(["train", "--data", *[str(labels / n) for n in train_names], "--out", str(run_dir),
+    if not (run_dir / "last.pt").is_file():
+        weights = backbone_weights_for(args.arch, args.backbone_weights)
+        _run(["train", "--data", *[str(labels / n) for n in train_names],
+              "--val-data", *[str(labels / n) for n in held_names], "--out", str(run_dir),
               "--arch", args.arch, "--epochs", str(epochs), "--batch-size", str(TRAIN_SETTINGS["batch_size"]),
-              *train_hw, "--precise-bn", str(TRAIN_SETTINGS["precise_bn"])], log=out / "train.log")
+              *train_hw, "--precise-bn", str(TRAIN_SETTINGS["precise_bn"]),
+              *(["--backbone-weights", weights] if weights else [])], log=out / "train.log")
     print((out / "train.log").read_text()[-600:] if (out / "train.log").is_file() else "", flush=True)
 
     _step(5, "export to ONNX (verified against torch)")
     model = out / "model.onnx"
-    _run(["export-onnx", str(run_dir / "best.pt"), "--out", str(model),
+    _run(["export-onnx", str(run_dir / "last.pt"), "--out", str(model),
           "--verify-data", str(data / "heldout-suburb")], log=out / "roadtrace.export.json")
 
     _step(6, "start the segment service and stream the held-out frames through it")
@@ -202,7 +230,7 @@ def run(args) -> int:
     try:
         _wait_ready(target, proc)
         print(f"  service ready on {target}", flush=True)
-        result = _stream_heldout(target, [data / n for n in SCENES if n.startswith("heldout")], out / "stream")
+        result = _stream_heldout(target, [data / n for n in held_names], out / "stream")
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -212,8 +240,12 @@ def run(args) -> int:
         log.close()
 
     _step(7, "results")
+    scored = {n: json.loads((out / "ablation" / f"{n}-autolabel.json").read_text()) for n in train_names + held_names}
+    held_auto = [scored[n] for n in held_names]
+    held_auto_iou = sum(r["tp"] for r in held_auto) / max(1, sum(r["tp"] + r["fp"] + r["fn"] for r in held_auto))
     summary = {
-        "autolabel_iou": {n: json.loads((out / "ablation" / f"{n}-autolabel.json").read_text())["iou"] for n in train_names},
+        "autolabel_iou": {n: scored[n]["iou"] for n in train_names},
+        "autolabel_heldout_iou": held_auto_iou,
         "ablation": {n: {row: round(v["iou"], 4) for row, v in t["rows"].items()} for n, t in tables.items()},
         "predictor_heldout": result,
         "service_stopped_cleanly": proc.returncode == 0,
@@ -223,7 +255,8 @@ def run(args) -> int:
     for n, v in summary["autolabel_iou"].items():
         print(f"autolabel IoU on {n}: {100 * v:.1f}")
     print(f"predictor ({args.arch}, trained on autolabels only) on {result['frames']} held-out frames: "
-          f"IoU {100 * result['iou']:.1f}  PRE {100 * result['precision']:.1f}  REC {100 * result['recall']:.1f}")
+          f"IoU {100 * result['iou']:.1f}  PRE {100 * result['precision']:.1f}  REC {100 * result['recall']:.1f}"
+          f"  (the autolabels of the same frames: IoU {100 * held_auto_iou:.1f})")
     print(f"service latency per frame: p50 {result['latency_ms_p50']:.1f} ms, p99 {result['latency_ms_p99']:.1f} ms")
     print(f"everything is in {out} (overlays: {labels}/*/overlays/); {summary['minutes']} min")
     return 0 if summary["service_stopped_cleanly"] else 1

@@ -2,6 +2,7 @@
 figures it prints recomputed from the masks it saved."""
 from __future__ import annotations
 
+import argparse
 import json
 
 import numpy as np
@@ -117,3 +118,16 @@ def test_the_demos_synth_and_autolabel_steps(tmp_path, monkeypatch):
     # the demo's scenes were `--scene NAME`; `--family NAME` is the same world for both
     for scene in ("countryside", "suburb"):
         assert family_config(scene) == SceneConfig.for_scene(scene)
+
+
+def test_auto_backbone_weights_are_the_packaged_imagenet_file_only_where_one_ships():
+    from roadtrace import demo
+
+    assert demo.backbone_weights_for(demo.EMBEDDED_ARCH, "auto") == "packaged"
+    assert demo.backbone_weights_for("lraspp_mobilenet_v3_large", "auto") is None  # no file ships: random
+    assert demo.backbone_weights_for(demo.EMBEDDED_ARCH, "none") is None
+    assert demo.backbone_weights_for("deeplabv3_resnet50", "/w/resnet50.pth") == "/w/resnet50.pth"
+    p = argparse.ArgumentParser()
+    pr.add_arguments(p)
+    a = p.parse_args(["out"])
+    assert (a.arch, a.backbone_weights) == (demo.EMBEDDED_ARCH, "auto")
