@@ -69,6 +69,12 @@ CANDIDATES = {
     "filter-m05+side2+margin": dict(camera_positive_filter="appearance", camera_filter_margin=-0.5,
                                     camera_side_negatives=2.0, camera_negative_margin=0.1,
                                     camera_negative_margin_within=2.0),
+    # positives where the height cue alone calls road and the patch looks like the trajectory
+    # (docs/camera-tuning.md "At 1224x400 (issue 12)")
+    "height0": dict(OFF, camera_height_positives=0.0),
+    "height-m05": dict(OFF, camera_height_positives=-0.5),
+    "filter-m05+side2+height0": dict(OFF, camera_positive_filter="appearance", camera_filter_margin=-0.5,
+                                     camera_side_negatives=2.0, camera_height_positives=0.0),
 }
 PAIRINGS = (("C+H", "H"), ("C+G", "G"), ("C+H+G", "H+G"), ("C+H+G+CRF", "H+G+CRF"))
 

@@ -139,6 +139,15 @@ class LabelerConfig:
     camera_negative_margin: float | None = None
     camera_negative_margin_within: float = 2.0
     camera_negative_corridor: float = 0.0
+    # Height-confident camera positives (issue 12, off: None).  With the H+G teacher a patch
+    # where the height cue alone calls road (l_h >= camera_positive_threshold) but the
+    # gradient cue does not (the oncoming lane's tracks, the lane ridge, the edge bands: l_lidar
+    # ~0.5) is no positive; camera_height_positives m makes it one where a model of the
+    # trajectory against the frame's negatives scores it above m (it looks like the driven
+    # surface), within camera_height_positives_within trajectory widths beside the trajectory
+    # (0: everywhere).  docs/camera-tuning.md "At 1224x400 (issue 12)".
+    camera_height_positives: float | None = None
+    camera_height_positives_within: float = 2.0
     # --- 12. fusion --------------------------------------------------------------------------
     fusion_mode: str = "mean"  # "mean" (paper) | "confidence" (lidar weighs |2 l - 1|)
     # --- 13. dense CRF -----------------------------------------------------------------------
@@ -200,7 +209,7 @@ _NON_NEGATIVE = {
     "segment_min_barrier", "segment_max_barrier_width", "segment_min_rings",
     "segment_height_slope", "segment_max_slope", "segment_flatness",
     "camera_side_negatives", "camera_side_negatives_alone", "camera_negative_corridor",
-    "camera_negative_margin_within",
+    "camera_negative_margin_within", "camera_height_positives_within",
 }
 # The choices of the string settings, listed once: the modules that act on them import them.
 OCCLUSION_POLICIES = ("stop", "discard")  # trajectory
@@ -244,6 +253,9 @@ def _validate(cfg: LabelerConfig) -> None:
             raise ConfigError(f"{f.name}: must be in [0, 1], got {v}")
     _validate_camera(cfg)
     check_device(cfg.features_device, "features_device")
+    if cfg.camera_height_positives is not None and not -1 <= cfg.camera_height_positives <= 1:
+        raise ConfigError("camera_height_positives: must be in [-1, 1] (the trajectory model scores "
+                          f"about +1 on the trajectory, -1 on the negatives) or null, got {cfg.camera_height_positives}")
     if cfg.height_downward_tolerance is not None and cfg.height_downward_tolerance < 0:
         raise ConfigError(f"height_downward_tolerance: must be >= 0 or null, got {cfg.height_downward_tolerance}")
     if cfg.occlusion_range_margin is not None and cfg.occlusion_range_margin < 0:

@@ -28,7 +28,7 @@ from .config import LabelerConfig
 from .crf import binary_label
 from .fusion import fuse_lidar_camera
 from .geometry import project_points
-from .lidar import LidarLabels, lidar_labels
+from .lidar import LidarLabels, lidar_labels, point_pixel_label
 from .segments import apply_second_segment
 from .trajectory import Trajectory, fit_trajectory
 
@@ -127,10 +127,12 @@ class Autolabeler:
                 continue
             grid = cam.backbone.grid_shape(frame.height, frame.width)
             future = self.future_frames(seq, j) or None
-            lidar = self._camera_lidar(frame, traj, None, future)
+            ll = self._lidar(frame, traj) if (cam.needs_lidar and self.lidar_components) else None
+            lidar = self._camera_lidar(frame, traj, ll, future)
             if cam.enough_reference(traj.mask, grid, lidar):
                 feats = cam.backbone.features(frame.image[None])[0]
-                cam.label_from_features(feats, traj.mask, (frame.height, frame.width), lidar=lidar)
+                cam.label_from_features(feats, traj.mask, (frame.height, frame.width), lidar=lidar,
+                                        height=self._height_pixel(frame, traj, ll, lidar))
                 return True
         return False
 
@@ -144,6 +146,16 @@ class Autolabeler:
         if ll is None:
             ll = self._lidar(frame, traj)
         return self._extended(frame, traj, ll, future)
+
+    def _height_pixel(self, frame, traj: Trajectory, ll: LidarLabels | None, lidar) -> np.ndarray | None:
+        """The pixel label of the height cue alone, for ``camera_height_positives``: only when
+        it is on, the camera learns from a lidar label and that label fuses the height cue
+        with another (with H alone the lidar label is that label already)."""
+        if (self.config.camera_height_positives is None or lidar is None or ll is None
+                or "height" not in self.lidar_components or len(self.lidar_components) < 2):
+            return None
+        return point_pixel_label(traj, ll.height, frame.scan.ring, (frame.height, frame.width),
+                                 frame.calib.K, frame.calib.extrinsics)
 
     # beyond the paper ------------------------------------------------------------------
     @property
@@ -278,7 +290,7 @@ class Autolabeler:
             t0 = time.perf_counter()
             lidar = l_lidar if (self.camera.needs_lidar and self.lidar_components) else None
             cl = self.camera.label_from_features(feats, traj.mask, (frame.height, frame.width),
-                                                 lidar=lidar)
+                                                 lidar=lidar, height=self._height_pixel(frame, traj, ll, lidar))
             l_cam, source = cl.label, cl.source
             t["camera"] = time.perf_counter() - t0
         t0 = time.perf_counter()

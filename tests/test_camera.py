@@ -842,3 +842,97 @@ def test_camera_taught_by_a_gradient_like_lidar_label_keeps_the_oncoming_lane():
         cam(base.replace(camera_negative_margin=0.0)).label_from_features(f, traj).patch_label)
     with pytest.raises(Exception, match="camera_negative_margin_within"):
         LabelerConfig(camera_negative_margin_within=-1.0)
+
+
+def _height_only_scene(seed=0):
+    """Patch features (20 x 40) of a two-lane road and a flush yard, with the H+G teacher's
+    labels (2 x 2 pixels per patch, known in pixel rows 16-39): the ego lane (columns 20 to
+    20 + w(r) - 1) is road to both cues (l_lidar 1); the oncoming lane (the w(r) columns left
+    of it) is road to the height cue and non-road to the gradient cue (l_lidar 0.5, neither a
+    positive nor a negative) and looks a little unlike the ego lane (less of its direction,
+    plus the other lane's tracks); the yard (the w(r) columns right of it) is as high as the
+    road (l_h 1, l_lidar 0.75) but looks like the banks (plus a direction of its own); banks
+    elsewhere (both cues 0).  Returns (features, trajectory mask, lidar pixel label, height
+    pixel label, ego, lane, yard, banks)."""
+    rng = np.random.default_rng(seed)
+    white, side, sky, tracks, lot = np.eye(6)[:5]
+    h, w = 20, 40
+    f = np.empty((h, w, 6))
+    f[:] = white - 0.3 * side
+    ego, lane, yard = (np.zeros((h, w), bool) for _ in range(3))
+    for r in range(4, h):
+        wr = 2 + round(6 * (r - 4) / 15)
+        ego[r, 20:20 + wr] = True
+        lane[r, 20 - wr:20] = True
+        yard[r, 20 + wr:20 + 2 * wr] = True
+    f[ego] = white + 0.3 * side
+    f[lane] = white - 0.05 * side + 0.3 * tracks
+    f[yard] = white - 0.3 * side + 0.3 * lot
+    f[:3] = sky
+    f += 0.03 * rng.normal(size=f.shape)
+    banks = ~(ego | lane | yard)
+    banks[:4] = False
+    up = lambda m: np.repeat(np.repeat(m, 2, 0), 2, 1)  # noqa: E731
+    traj = np.zeros((2 * h, 2 * w), bool)
+    traj[16:] = up(ego)[16:]
+    height = np.where(up(ego | lane | yard), 1.0, 0.0).astype(np.float32)
+    lidar = np.select([up(ego), up(lane), up(yard)], [1.0, 0.5, 0.75], 0.0).astype(np.float32)
+    height[:16] = np.nan
+    lidar[:16] = np.nan
+    return f.astype(np.float32), traj, lidar, height, ego, lane, yard, banks
+
+
+def test_height_positives_are_the_height_road_patches_that_look_like_the_trajectory():
+    from roadtrace.labeler.camera.discriminant import height_positives
+
+    f, traj_px, lidar, height, ego, lane, yard, banks = _height_only_scene()
+    traj = trajectory_patches(traj_px, (20, 40), 0.5)
+    pos, neg = training_patches(traj, patch_label(lidar, (20, 40)))
+    hp = patch_label(height, (20, 40))
+    assert not (pos & lane).any() and not (neg & lane).any()  # l_lidar 0.5: neither class
+    got = height_positives(f, traj, hp, neg, margin=-0.5, within=2.0)
+    known = np.isfinite(hp)
+    np.testing.assert_array_equal(got[lane & known], True)  # the oncoming lane joins
+    assert not got[yard].any()  # as high as the road, but looks like the banks
+    assert not got[banks].any() and not got[traj].any() and not got[~known].any()
+    # the margin: at 0.5 the lane (which scores between the banks and the trajectory) is out
+    assert not height_positives(f, traj, hp, neg, margin=0.5, within=2.0)[lane].any()
+    # within 0.4 widths only the lane's patches next to the trajectory can join
+    narrow = height_positives(f, traj, hp, neg, margin=-0.5, within=0.4)
+    assert 0 < narrow.sum() < got.sum() and not (narrow & ~got).any()
+    # too few negatives: none
+    assert not height_positives(f, traj, hp, np.zeros_like(neg), margin=-0.5).any()
+    with pytest.raises(Exception, match="height"):
+        height_positives(f, traj, hp[:-1], neg)
+
+
+def test_camera_taught_by_height_and_gradient_keeps_the_lane_only_the_height_cue_calls_road():
+    """The oncoming lane at l_lidar 0.5 (H road, G not) is no sample for the camera, which then
+    scores it under 0.5 and the mean with the lidar loses it.  With camera_height_positives it
+    is a positive where it looks like the trajectory: the camera labels it road, and the flush
+    yard (road height, bank look) stays background.  Off (the default) or without the height
+    label, the camera is unchanged."""
+    f, traj, lidar, height, ego, lane, yard, banks = _height_only_scene()
+    near = np.zeros_like(lane)
+    near[8:] = True
+    base = LabelerConfig(min_refrence_feats=10)
+
+    def label(h=height, **kw):
+        cam = CameraLabeler(backbone=object(), config=base.replace(**kw), min_feats_rule="count")
+        return cam.label_from_features(f, traj, lidar=lidar, height=h).patch_label
+
+    lp = patch_label(lidar, (20, 40))
+    off = label()
+    assert ((off + lp) / 2)[lane & near].mean() < 0.45  # fused: the lane is lost
+    on = label(camera_height_positives=-0.5)
+    assert on[lane & near].mean() > 0.9 and ((on + lp) / 2)[lane & near].min() > 0.5
+    assert on[yard & near].mean() < 0.1 and on[banks & near].mean() < 0.1
+    assert on[ego & near].mean() > 0.9
+    np.testing.assert_array_equal(label(h=None, camera_height_positives=-0.5), off)
+    with pytest.raises(Exception, match="camera_height_positives"):
+        LabelerConfig(camera_height_positives=1.5)
+    with pytest.raises(Exception, match="camera_height_positives_within"):
+        LabelerConfig(camera_height_positives_within=-1.0)
+    with pytest.raises(Exception, match="height"):
+        CameraLabeler(backbone=object(), config=base).label_from_features(f, traj, lidar=lidar,
+                                                                          height=height[:-1])

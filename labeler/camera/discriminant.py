@@ -38,6 +38,12 @@ Options against copying the lidar's mistakes (docs/camera-tuning.md):
   ridge) are not learnt.  ``camera_negative_corridor`` (off) drops every lidar negative near
   the trajectory instead.
 
+* ``height_positives`` (``camera_height_positives``, off by default): with the H+G teacher,
+  patches the height cue alone calls road with confidence (the gradient cue calling the
+  oncoming lane's tracks, the lane ridge and the edge bands non-road leaves them at
+  l_lidar ~0.5, neither class) become positives where a model of the trajectory against the
+  negatives scores them above a margin, near the trajectory.
+
 All functions are pure and vectorised; ``CameraLabeler`` (``labeler.camera.label``) holds the
 model of the last frame that had enough samples (the 200-rule, counted on the positives).
 """
@@ -168,6 +174,35 @@ def lidar_negative_filter(features: np.ndarray, trajectory: np.ndarray, lidar_ne
         return ln
     s0 = ridge_score(features, fit_discriminant(features, traj, cn, ridge))
     return ln & ~(s0 > margin)
+
+
+def height_positives(features: np.ndarray, trajectory: np.ndarray, height: np.ndarray,
+                     negative: np.ndarray, threshold: float = 0.97, margin: float = 0.0,
+                     within: float = 2.0, ridge: float = 1e-2, min_patches: int = 16) -> np.ndarray:
+    """(h, w) bool: the patches the height cue alone calls road that look like the trajectory.
+
+    ``height``: the (h, w) patch label of the height cue alone (NaN = unknown).  A model fitted
+    on the trajectory patches against ``negative`` scores every patch; returned are the
+    patches with ``height`` >= ``threshold``, a score above ``margin`` and within ``within``
+    trajectory widths beside the trajectory in its rows (0: everywhere), the trajectory
+    itself excluded.  Too few trajectory or negative patches: none.
+    """
+    traj = np.asarray(trajectory, bool)
+    hp = np.asarray(height, np.float32)
+    if hp.shape != traj.shape:
+        raise CameraLabelError(f"height: patch shape {hp.shape} differs from the trajectory's {traj.shape}")
+    neg = np.asarray(negative, bool) & ~traj
+    out = np.zeros(traj.shape, bool)
+    if traj.sum() < min_patches or neg.sum() < min_patches:
+        return out
+    with np.errstate(invalid="ignore"):
+        cand = (hp >= threshold) & ~traj  # NaN compares False: unknown is no candidate
+    if within > 0:
+        cand &= trajectory_corridor(traj, within)
+    if not cand.any():
+        return out
+    s0 = ridge_score(features, fit_discriminant(features, traj, neg, ridge))
+    return cand & (s0 > margin)
 
 
 def appearance_filter(features: np.ndarray, trajectory: np.ndarray, positive: np.ndarray,

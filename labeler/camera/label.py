@@ -41,6 +41,7 @@ from ..config import CAMERA_SCORINGS  # listed once, in config
 from .discriminant import (
     appearance_filter,
     discriminant_label,
+    height_positives,
     side_negatives,
     fit_discriminant,
     lidar_negative_filter,
@@ -229,11 +230,13 @@ class CameraLabeler:
 
     def label_from_features(self, features: np.ndarray, trajectory_mask: np.ndarray,
                             image_shape: tuple[int, int] | None = None,
-                            lidar: np.ndarray | None = None) -> CameraLabel:
+                            lidar: np.ndarray | None = None,
+                            height: np.ndarray | None = None) -> CameraLabel:
         """One frame from its (h, w, D) features; updates the reference memory.
 
         ``lidar``: the frame's (H, W) lidar pixel label (NaN = unknown), used by the
-        ``discriminant`` scoring (ignored by the others).
+        ``discriminant`` scoring (ignored by the others).  ``height``: the (H, W) pixel label
+        of the height cue alone, used only with ``camera_height_positives``.
         """
         f = np.asarray(features, np.float32)
         if f.ndim != 3:
@@ -248,11 +251,13 @@ class CameraLabeler:
             )
         if lidar is not None and np.shape(lidar) != shape:
             raise CameraLabelError(f"lidar: shape {np.shape(lidar)} differs from the image {shape}")
+        if height is not None and np.shape(height) != shape:
+            raise CameraLabelError(f"height: shape {np.shape(height)} differs from the image {shape}")
         grid = f.shape[:2]
         traj = trajectory_patches(mask.astype(bool), grid, self.min_patch_fraction)
         need = self._need(grid)
         if self.scoring == "discriminant":
-            return self._discriminant(f, traj, need, shape, lidar)
+            return self._discriminant(f, traj, need, shape, lidar, height)
         ref, source, n = self.memory.update(f, traj, min_feats=need)
         if ref is None:
             return self._unknown(grid, shape, traj, source, n, need)
@@ -270,8 +275,10 @@ class CameraLabeler:
         pos, neg = self._samples(traj, grid, lidar)
         return int(pos.sum()) >= need and int(neg.sum()) >= need
 
-    def _samples(self, traj, grid, lidar, features=None) -> tuple[np.ndarray, np.ndarray]:
-        """(positive, negative) patch masks of one frame (``features``: for the filters)."""
+    def _samples(self, traj, grid, lidar, features=None, height=None) -> tuple[np.ndarray, np.ndarray]:
+        """(positive, negative) patch masks of one frame (``features``: for the filters;
+        ``height``: the (H, W) pixel label of the height cue alone, for
+        ``camera_height_positives``)."""
         c = self.config
         lp = None if lidar is None or c.camera_negatives == "top" else lidar_patch_label(lidar, grid)
         pos, neg = training_patches(traj, lp, c.camera_positive_threshold, c.camera_negative_threshold,
@@ -282,6 +289,12 @@ class CameraLabeler:
             neg = (neg | side_negatives(traj, k)) & ~pos
         if lp is None:
             return pos, neg
+        if features is not None and height is not None and c.camera_height_positives is not None:
+            extra = height_positives(features, traj, lidar_patch_label(height, grid), neg,
+                                     c.camera_positive_threshold, c.camera_height_positives,
+                                     c.camera_height_positives_within, c.camera_ridge,
+                                     c.camera_min_patches)
+            pos, neg = pos | extra, neg & ~extra
         if features is not None and c.camera_positive_filter != "none":
             pos, neg = appearance_filter(features, traj, pos, neg, c.camera_ridge,
                                          c.camera_filter_margin, c.camera_positive_filter,
@@ -307,9 +320,9 @@ class CameraLabeler:
         neg = (neg & ~by_lidar) | kept
         return pos, neg
 
-    def _discriminant(self, f, traj, need, shape, lidar) -> CameraLabel:
+    def _discriminant(self, f, traj, need, shape, lidar, height=None) -> CameraLabel:
         grid = f.shape[:2]
-        pos, neg = self._samples(traj, grid, lidar, f)
+        pos, neg = self._samples(traj, grid, lidar, f, height)
         n = int(pos.sum())
         if n >= max(need, 1) and int(neg.sum()) >= max(need, 1):
             self.model = fit_discriminant(f, pos, neg, self.config.camera_ridge)
