@@ -131,8 +131,9 @@ class Autolabeler:
             lidar = self._camera_lidar(frame, traj, ll, future)
             if cam.enough_reference(traj.mask, grid, lidar):
                 feats = cam.backbone.features(frame.image[None])[0]
+                height = self._height_pixel(frame, traj, ll, lidar)
                 cam.label_from_features(feats, traj.mask, (frame.height, frame.width), lidar=lidar,
-                                        height=self._height_pixel(frame, traj, ll, lidar))
+                                        **({} if height is None else {"height": height}))
                 return True
         return False
 
@@ -289,8 +290,9 @@ class Autolabeler:
         if self.camera is not None:
             t0 = time.perf_counter()
             lidar = l_lidar if (self.camera.needs_lidar and self.lidar_components) else None
+            height = self._height_pixel(frame, traj, ll, lidar)
             cl = self.camera.label_from_features(feats, traj.mask, (frame.height, frame.width),
-                                                 lidar=lidar, height=self._height_pixel(frame, traj, ll, lidar))
+                                                 lidar=lidar, **({} if height is None else {"height": height}))
             l_cam, source = cl.label, cl.source
             t["camera"] = time.perf_counter() - t0
         t0 = time.perf_counter()
