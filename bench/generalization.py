@@ -31,14 +31,23 @@ DEFAULT_FAMILIES = ("countryside", "suburb", "flat-shoulder", "low-shoulder", "f
                     "divided", "parked", "curves-crests", "bare-road", "side-streets", "vibration")
 # LabelerConfig overrides per candidate (the first is the baseline: the current defaults).
 # The defaults since this protocol's first run: height_downward_tolerance 0.15 (it was None)
-# and camera_side_negatives_alone 3 (it was 0); "before" is what they were.  Every other name
+# and camera_side_negatives_alone 3 (it was 0); "before" is what they were.  Since the
+# 1224x400 runs also the appearance filter at margin -0.5 and side negatives at 3 widths with a
+# lidar teacher ("filter-m05+side3"); "unfiltered" is the defaults before that.  Every other name
 # reproduces the configuration of that name in the tables of docs/camera-tuning.md.
 # camera_negative_margin stays off by default (None); candidates named before it pin it off
 # (so they keep their figures if it ever becomes a default), the margin* candidates set it.
-OFF = {"camera_negative_margin": None}
+# NOFILTER pins the appearance filter and the side negatives with a lidar teacher off (as
+# they were before the 1224x400 runs), so every candidate named before them keeps its figures
+# whatever the defaults of those options.
+NOFILTER = dict(camera_positive_filter="none", camera_filter_margin=0.0, camera_side_negatives=0.0)
+OFF = dict(NOFILTER, camera_negative_margin=None)
 BEFORE = dict(OFF, height_downward_tolerance=None, camera_side_negatives_alone=0.0)
 CANDIDATES = {
     "default": {},
+    # the defaults before the 1224x400 runs (no appearance filter, no side negatives with a
+    # lidar teacher): what "default" was in every table before docs/camera-tuning.md "At 1224x400"
+    "unfiltered": dict(NOFILTER),
     "before": dict(BEFORE),
     "paper-rule": dict(BEFORE, camera_reference_rule="paper"),
     "filter": dict(BEFORE, camera_positive_filter="appearance"),
@@ -61,14 +70,18 @@ CANDIDATES = {
     "margin-off": dict(OFF),
     "corridor1": dict(OFF, camera_negative_corridor=1.0),
     "corridor2": dict(OFF, camera_negative_corridor=2.0),
-    "margin0.1-in2": dict(camera_negative_margin=0.1, camera_negative_margin_within=2.0),
-    "margin0.1-in1": dict(camera_negative_margin=0.1, camera_negative_margin_within=1.0),
-    "margin0": dict(camera_negative_margin=0.0, camera_negative_margin_within=0.0),
-    "margin0.25": dict(camera_negative_margin=0.25, camera_negative_margin_within=0.0),
-    "margin0-in2": dict(camera_negative_margin=0.0, camera_negative_margin_within=2.0),
+    "margin0.1-in2": dict(NOFILTER, camera_negative_margin=0.1, camera_negative_margin_within=2.0),
+    "margin0.1-in1": dict(NOFILTER, camera_negative_margin=0.1, camera_negative_margin_within=1.0),
+    "margin0": dict(NOFILTER, camera_negative_margin=0.0, camera_negative_margin_within=0.0),
+    "margin0.25": dict(NOFILTER, camera_negative_margin=0.25, camera_negative_margin_within=0.0),
+    "margin0-in2": dict(NOFILTER, camera_negative_margin=0.0, camera_negative_margin_within=2.0),
     "filter-m05+side2+margin": dict(camera_positive_filter="appearance", camera_filter_margin=-0.5,
                                     camera_side_negatives=2.0, camera_negative_margin=0.1,
                                     camera_negative_margin_within=2.0),
+    # side negatives 3 widths beside (2 put the far side of a wide road among the negatives on
+    # coarse grids: the 408x136 suburb test sequence)
+    "filter-m05+side3": dict(OFF, camera_positive_filter="appearance", camera_filter_margin=-0.5,
+                             camera_side_negatives=3.0),
     # positives where the height cue alone calls road and the patch looks like the trajectory
     # (docs/camera-tuning.md "At 1224x400 (issue 12)")
     "height0": dict(OFF, camera_height_positives=0.0),

@@ -115,14 +115,18 @@ class LabelerConfig:
     # (score > camera_filter_margin); "both": also drop lidar negatives that look like the
     # trajectory.  camera_side_negatives k > 0: patches more than k trajectory widths beside
     # the trajectory (in its rows) are negatives too.
-    # Measured with bench.generalization (docs/camera-tuning.md "Scene families"). Off by
-    # default because each lost somewhere: the filter on a 408x136 suburb sequence (camera
-    # 81.2 -> 74.4), side negatives with a lidar teacher on countryside and curves.  Side
-    # negatives for the camera alone (no lidar teacher: the C row, `--components camera`),
-    # k = 3: C 57.8 -> 73.6 on the held-out report seeds, better on every family there.
-    camera_positive_filter: str = "none"
-    camera_filter_margin: float = 0.0
-    camera_side_negatives: float = 0.0
+    # Measured with bench.generalization (docs/camera-tuning.md "Scene families" and "At
+    # 1224x400").  Default since the 1224x400 runs: the filter at margin -0.5 with side
+    # negatives at k = 3 ("filter-m05+side3"): chosen on all eleven leave-one-family-out folds
+    # at 1224x400, C+H+G+CRF 90.9 -> 92.7 on the held-out report seeds, lower on no family
+    # there nor at 612x200 (88.1 -> 89.5); the README's 40-frame table 94.1 -> 94.4.  k = 2
+    # wins more at 1224x400 but loses at 612x200 (countryside -3.4) and on the 408x136 suburb
+    # test sequence (89.6 -> 81.9); "none" / 0 / 0 is the method before.  Side negatives for
+    # the camera alone (no lidar teacher: the C row, `--components camera`), k = 3: C 57.8 ->
+    # 73.6 on the held-out report seeds, better on every family there.
+    camera_positive_filter: str = "appearance"
+    camera_filter_margin: float = -0.5
+    camera_side_negatives: float = 3.0
     camera_side_negatives_alone: float = 3.0  # k for the camera taught by no lidar cue
     # Lidar-given negatives the camera should not learn (issue 12: the G cue calls ruts, the
     # oncoming lane's tracks and the lane ridge non-road with confidence).

@@ -44,3 +44,24 @@ def test_ablation_rows_are_summed_under_the_paper_names_the_tables_use():
         add(acc, {r.key: {"tp": 3, "fp": 1, "fn": 2, "label": r.label} for r in ROWS})
     assert set(acc) == {r.label for r in ROWS} and acc["C+H+G+CRF"] == [6, 2, 4]
     assert all(cam in acc and lid in acc for cam, lid in PAIRINGS)
+
+
+def test_candidates_keep_their_figures_when_the_defaults_move():
+    """The tables of docs/camera-tuning.md name candidates; since the appearance filter and the
+    side negatives with a lidar teacher are defaults, `filter-m05+side3` is the default and
+    `unfiltered` the defaults before it (three fields apart), and every older candidate pins
+    the filter and the side negatives off unless it sets them."""
+    from dataclasses import asdict
+
+    from bench.generalization import CANDIDATES
+    from roadtrace.labeler.config import LabelerConfig
+
+    base = LabelerConfig()
+    assert base.replace(**CANDIDATES["filter-m05+side3"]) == base
+    unf = asdict(base.replace(**CANDIDATES["unfiltered"]))
+    moved = {k for k, v in asdict(base).items() if unf[k] != v}
+    assert moved == {"camera_positive_filter", "camera_filter_margin", "camera_side_negatives"}
+    for name in ("before", "filter-m05", "margin0.1-in2", "margin-off", "height0", "side2"):
+        cfg = base.replace(**CANDIDATES[name])
+        assert cfg.camera_side_negatives == (2.0 if name == "side2" else 0.0), name
+        assert cfg.camera_positive_filter == ("appearance" if name == "filter-m05" else "none"), name
