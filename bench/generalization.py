@@ -88,6 +88,8 @@ CANDIDATES = {
     "height-m05": dict(OFF, camera_height_positives=-0.5),
     "filter-m05+side2+height0": dict(OFF, camera_positive_filter="appearance", camera_filter_margin=-0.5,
                                      camera_side_negatives=2.0, camera_height_positives=0.0),
+    "filter-m05+side3+height0": dict(OFF, camera_positive_filter="appearance", camera_filter_margin=-0.5,
+                                     camera_side_negatives=3.0, camera_height_positives=0.0),
 }
 PAIRINGS = (("C+H", "H"), ("C+G", "G"), ("C+H+G", "H+G"), ("C+H+G+CRF", "H+G+CRF"))
 
