@@ -115,14 +115,18 @@ class LabelerConfig:
     # (score > camera_filter_margin); "both": also drop lidar negatives that look like the
     # trajectory.  camera_side_negatives k > 0: patches more than k trajectory widths beside
     # the trajectory (in its rows) are negatives too.
-    # Measured with bench.generalization (docs/camera-tuning.md "Scene families"). Off by
-    # default because each lost somewhere: the filter on a 408x136 suburb sequence (camera
-    # 81.2 -> 74.4), side negatives with a lidar teacher on countryside and curves.  Side
-    # negatives for the camera alone (no lidar teacher: the C row, `--components camera`),
-    # k = 3: C 57.8 -> 73.6 on the held-out report seeds, better on every family there.
-    camera_positive_filter: str = "none"
-    camera_filter_margin: float = 0.0
-    camera_side_negatives: float = 0.0
+    # Measured with bench.generalization (docs/camera-tuning.md "Scene families" and "At
+    # 1224x400").  Default since the 1224x400 runs: the filter at margin -0.5 with side
+    # negatives at k = 3 ("filter-m05+side3"): chosen on all eleven leave-one-family-out folds
+    # at 1224x400, C+H+G+CRF 90.9 -> 92.7 on the held-out report seeds, lower on no family
+    # there nor at 612x200 (88.1 -> 89.5); the README's 40-frame table 94.1 -> 94.4.  k = 2
+    # wins more at 1224x400 but loses at 612x200 (countryside -3.4) and on the 408x136 suburb
+    # test sequence (89.6 -> 81.9); "none" / 0 / 0 is the method before.  Side negatives for
+    # the camera alone (no lidar teacher: the C row, `--components camera`), k = 3: C 57.8 ->
+    # 73.6 on the held-out report seeds, better on every family there.
+    camera_positive_filter: str = "appearance"
+    camera_filter_margin: float = -0.5
+    camera_side_negatives: float = 3.0
     camera_side_negatives_alone: float = 3.0  # k for the camera taught by no lidar cue
     # Lidar-given negatives the camera should not learn (issue 12: the G cue calls ruts, the
     # oncoming lane's tracks and the lane ridge non-road with confidence).
@@ -139,6 +143,15 @@ class LabelerConfig:
     camera_negative_margin: float | None = None
     camera_negative_margin_within: float = 2.0
     camera_negative_corridor: float = 0.0
+    # Height-confident camera positives (issue 12, off: None).  With the H+G teacher a patch
+    # where the height cue alone calls road (l_h >= camera_positive_threshold) but the
+    # gradient cue does not (the oncoming lane's tracks, the lane ridge, the edge bands: l_lidar
+    # ~0.5) is no positive; camera_height_positives m makes it one where a model of the
+    # trajectory against the frame's negatives scores it above m (it looks like the driven
+    # surface), within camera_height_positives_within trajectory widths beside the trajectory
+    # (0: everywhere).  docs/camera-tuning.md "At 1224x400 (issue 12)".
+    camera_height_positives: float | None = None
+    camera_height_positives_within: float = 2.0
     # --- 12. fusion --------------------------------------------------------------------------
     fusion_mode: str = "mean"  # "mean" (paper) | "confidence" (lidar weighs |2 l - 1|)
     # --- 13. dense CRF -----------------------------------------------------------------------
@@ -200,7 +213,7 @@ _NON_NEGATIVE = {
     "segment_min_barrier", "segment_max_barrier_width", "segment_min_rings",
     "segment_height_slope", "segment_max_slope", "segment_flatness",
     "camera_side_negatives", "camera_side_negatives_alone", "camera_negative_corridor",
-    "camera_negative_margin_within",
+    "camera_negative_margin_within", "camera_height_positives_within",
 }
 # The choices of the string settings, listed once: the modules that act on them import them.
 OCCLUSION_POLICIES = ("stop", "discard")  # trajectory
@@ -244,6 +257,9 @@ def _validate(cfg: LabelerConfig) -> None:
             raise ConfigError(f"{f.name}: must be in [0, 1], got {v}")
     _validate_camera(cfg)
     check_device(cfg.features_device, "features_device")
+    if cfg.camera_height_positives is not None and not -1 <= cfg.camera_height_positives <= 1:
+        raise ConfigError("camera_height_positives: must be in [-1, 1] (the trajectory model scores "
+                          f"about +1 on the trajectory, -1 on the negatives) or null, got {cfg.camera_height_positives}")
     if cfg.height_downward_tolerance is not None and cfg.height_downward_tolerance < 0:
         raise ConfigError(f"height_downward_tolerance: must be >= 0 or null, got {cfg.height_downward_tolerance}")
     if cfg.occlusion_range_margin is not None and cfg.occlusion_range_margin < 0:
