@@ -248,10 +248,12 @@ def test_interrupted_driver_resumes_without_relabelling(local_ray, seqs, sequent
     out = tmp_path / "fleet"
     proc = subprocess.Popen([sys.executable, "-c", DRIVER, str(out), *map(str, seqs)], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    deadline = time.time() + 120
+    deadline = time.time() + 300  # Ray's start and the first chunk take minutes on a loaded box
     while time.time() < deadline and len(list(out.glob("*/labels/*.png"))) < 3:
         assert proc.poll() is None, proc.stdout.read()
         time.sleep(0.05)
+    # interrupt only mid-run: a SIGINT during Ray's start-up is not the case under test
+    assert len(list(out.glob("*/labels/*.png"))) >= 3, "the driver wrote no 3 labels in 300 s"
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=60) == 130, proc.stdout.read()
     before = {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in out.glob("*/*/*.png")}
