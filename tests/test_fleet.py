@@ -219,8 +219,10 @@ def test_a_bad_frame_fails_alone_with_its_reason(local_ray, seqs, sequential, tm
 
 
 DRIVER = """
-import sys, time
+import signal, sys, time
 from pathlib import Path
+# Ctrl-C as a shell gives it, whatever disposition the test process's parent left for SIGINT
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from roadtrace.labeler.fleet import FleetOptions, run_fleet
 from roadtrace.labeler.runner import RunSpec, _make_labeler
 
@@ -254,8 +256,11 @@ def test_interrupted_driver_resumes_without_relabelling(local_ray, seqs, sequent
         time.sleep(0.05)
     # interrupt only mid-run: a SIGINT during Ray's start-up is not the case under test
     assert len(list(out.glob("*/labels/*.png"))) >= 3, "the driver wrote no 3 labels in 300 s"
+    n_at_interrupt = len(list(out.glob("*/labels/*.png")))
     proc.send_signal(signal.SIGINT)
-    assert proc.wait(timeout=60) == 130, proc.stdout.read()
+    rc = proc.wait(timeout=60)
+    assert rc == 130, (f"exit {rc}: {n_at_interrupt} labels at the interrupt, "
+                       f"{len(list(out.glob('*/labels/*.png')))} at the end", proc.stdout.read())
     before = {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in out.glob("*/*/*.png")}
     n_done = len(list(out.glob("*/labels/*.png")))
     assert 3 <= n_done < 12
