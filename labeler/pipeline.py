@@ -127,22 +127,27 @@ class Autolabeler:
                 continue
             grid = cam.backbone.grid_shape(frame.height, frame.width)
             future = self.future_frames(seq, j) or None
-            ll = self._lidar(frame, traj) if (cam.needs_lidar and self.lidar_components) else None
+            ll = self._lidar(frame, traj) if self._camera_learns_lidar else None
             lidar = self._camera_lidar(frame, traj, ll, future)
             if cam.enough_reference(traj.mask, grid, lidar):
                 feats = cam.backbone.features(frame.image[None])[0]
                 height = self._height_pixel(frame, traj, ll, lidar)
                 cam.label_from_features(feats, traj.mask, (frame.height, frame.width), lidar=lidar,
-                                        **({} if height is None else {"height": height}))
+                                        height=height)
                 return True
         return False
+
+    @property
+    def _camera_learns_lidar(self) -> bool:
+        """Whether the camera learns from the fused lidar cues (not the camera alone)."""
+        return self.camera is not None and self.camera.needs_lidar and bool(self.lidar_components)
 
     def _camera_lidar(self, frame, traj: Trajectory, ll: LidarLabels | None,
                       future=None) -> np.ndarray | None:
         """The lidar pixel label the camera learns from: the label of the lidar cues that are
         fused (H+G by default, extended as configured), None for the camera alone, so no cue
         enters that was not asked for; reuses ``ll`` when given."""
-        if self.camera is None or not self.camera.needs_lidar or not self.lidar_components:
+        if not self._camera_learns_lidar:
             return None
         if ll is None:
             ll = self._lidar(frame, traj)
@@ -289,10 +294,10 @@ class Autolabeler:
         l_cam, source = None, "off"
         if self.camera is not None:
             t0 = time.perf_counter()
-            lidar = l_lidar if (self.camera.needs_lidar and self.lidar_components) else None
+            lidar = l_lidar if self._camera_learns_lidar else None
             height = self._height_pixel(frame, traj, ll, lidar)
             cl = self.camera.label_from_features(feats, traj.mask, (frame.height, frame.width),
-                                                 lidar=lidar, **({} if height is None else {"height": height}))
+                                                 lidar=lidar, height=height)
             l_cam, source = cl.label, cl.source
             t["camera"] = time.perf_counter() - t0
         t0 = time.perf_counter()

@@ -34,6 +34,7 @@ from torchvision.models import segmentation as tv_seg
 
 from roadtrace.core.errors import RoadtraceError
 from roadtrace.core.registry import Registry
+from roadtrace.labeler.camera.efficientnet import NORMALIZATIONS as LITE_NORMALIZATIONS
 
 # ImageNet statistics of torchvision's backbones, applied to RGB in [0, 1].
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -76,11 +77,11 @@ def _map_efficientnet_lite0(key: str) -> str | None:
 
 _BACKBONE_MAPPERS["efficientnet_lite0"] = _map_efficientnet_lite0
 
-# (mean, std) on RGB in [0, 1] that each backbone's ImageNet weights were trained with.
-TF_MEAN, TF_STD = (127.0 / 255,) * 3, (128.0 / 255,) * 3
+# (mean, std) on RGB in [0, 1] that each backbone's ImageNet weights were trained with; the
+# Lite weights' (x - 127) / 128 is defined once, beside the labeler's Lite0 backbone.
 _NORMALIZATION = {"resnet50": (IMAGENET_MEAN, IMAGENET_STD),
                   "mobilenet_v3_large": (IMAGENET_MEAN, IMAGENET_STD),
-                  "efficientnet_lite0": (TF_MEAN, TF_STD)}
+                  "efficientnet_lite0": LITE_NORMALIZATIONS["tf"]}
 
 
 @dataclass(frozen=True)

@@ -241,8 +241,11 @@ def run(args) -> int:
 
     _step(7, "results")
     scored = {n: json.loads((out / "ablation" / f"{n}-autolabel.json").read_text()) for n in train_names + held_names}
-    held_auto = [scored[n] for n in held_names]
-    held_auto_iou = sum(r["tp"] for r in held_auto) / max(1, sum(r["tp"] + r["fp"] + r["fn"] for r in held_auto))
+    from roadtrace.core.metrics import Confusion
+
+    held_auto = sum((Confusion(scored[n]["tp"], scored[n]["fp"], scored[n]["fn"]) for n in held_names),
+                    Confusion(0, 0, 0))
+    held_auto_iou = held_auto.scores()["iou"]
     summary = {
         "autolabel_iou": {n: scored[n]["iou"] for n in train_names},
         "autolabel_heldout_iou": held_auto_iou,
