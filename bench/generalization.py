@@ -40,11 +40,17 @@ DEFAULT_FAMILIES = ("countryside", "suburb", "flat-shoulder", "low-shoulder", "f
 # NOFILTER pins the appearance filter and the side negatives with a lidar teacher off (as
 # they were before the 1224x400 runs), so every candidate named before them keeps its figures
 # whatever the defaults of those options.
-NOFILTER = dict(camera_positive_filter="none", camera_filter_margin=0.0, camera_side_negatives=0.0)
+# UNCHECKED pins the camera's trajectory check off (a default since issue 12's last runs,
+# docs/camera-tuning.md "A second opinion"): "unchecked" is the defaults before it, and every
+# candidate named before it keeps its figures.
+UNCHECKED = dict(camera_trajectory_check=False)
+NOFILTER = dict(UNCHECKED, camera_positive_filter="none", camera_filter_margin=0.0,
+                camera_side_negatives=0.0)
 OFF = dict(NOFILTER, camera_negative_margin=None)
 BEFORE = dict(OFF, height_downward_tolerance=None, camera_side_negatives_alone=0.0)
 CANDIDATES = {
     "default": {},
+    "unchecked": dict(UNCHECKED),
     # the defaults before the 1224x400 runs (no appearance filter, no side negatives with a
     # lidar teacher): what "default" was in every table before docs/camera-tuning.md "At 1224x400"
     "unfiltered": dict(NOFILTER),
@@ -75,7 +81,7 @@ CANDIDATES = {
     "margin0": dict(NOFILTER, camera_negative_margin=0.0, camera_negative_margin_within=0.0),
     "margin0.25": dict(NOFILTER, camera_negative_margin=0.25, camera_negative_margin_within=0.0),
     "margin0-in2": dict(NOFILTER, camera_negative_margin=0.0, camera_negative_margin_within=2.0),
-    "filter-m05+side2+margin": dict(camera_positive_filter="appearance", camera_filter_margin=-0.5,
+    "filter-m05+side2+margin": dict(UNCHECKED, camera_positive_filter="appearance", camera_filter_margin=-0.5,
                                     camera_side_negatives=2.0, camera_negative_margin=0.1,
                                     camera_negative_margin_within=2.0),
     # side negatives 3 widths beside (2 put the far side of a wide road among the negatives on

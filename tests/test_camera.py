@@ -733,7 +733,8 @@ def test_appearance_filter_keeps_the_lidar_from_teaching_its_mistakes():
     lidar[:10] = np.nan
     shoulder = np.zeros((20, 30), bool)
     shoulder[5:, 0:10] = True
-    base = LabelerConfig(min_refrence_feats=10, camera_positive_filter="none")
+    base = LabelerConfig(min_refrence_feats=10, camera_positive_filter="none",
+                         camera_trajectory_check=False)
     plain = CameraLabeler(backbone=object(), config=base, min_feats_rule="count")
     assert plain.label_from_features(f, traj, lidar=lidar).patch_label[shoulder].mean() > 0.4
     cam = CameraLabeler(backbone=object(), config=base.replace(camera_positive_filter="appearance"),
@@ -743,6 +744,64 @@ def test_appearance_filter_keeps_the_lidar_from_teaching_its_mistakes():
     assert res.patch_label[5:, 10:20].mean() > 0.8  # the rest of the road stays road
     with pytest.raises(Exception, match="camera_positive_filter"):
         LabelerConfig(camera_positive_filter="sometimes")
+
+
+def test_trajectory_check_is_halfway_down_where_the_trajectory_model_is_lower():
+    from roadtrace.labeler.camera.discriminant import trajectory_check
+
+    l = np.array([0.9, 0.9, 0.2, np.nan, 0.6], np.float32)
+    t = np.array([0.1, 1.0, 0.8, 0.5, np.nan], np.float32)
+    out = trajectory_check(l, t)
+    np.testing.assert_allclose(out[:3], [0.5, 0.9, 0.2])  # lowered; never raised
+    assert np.isnan(out[3:]).all()  # unknown in either stays unknown
+    with pytest.raises(Exception, match="trajectory_label"):
+        trajectory_check(l, t[:3])
+
+
+def test_trajectory_check_lowers_what_only_the_lidar_called_road():
+    """A level snow shoulder that the lidar calls road with confidence (as on the flat-shoulder
+    family): the lidar-taught camera learns it as road; the model taught by the trajectory alone
+    has the same field far beside the road (past three trajectory widths) as its negatives and
+    calls it background, so with the check the shoulder falls to about halfway while the road
+    stays road."""
+    rng = np.random.default_rng(3)
+    d = 6
+    white, side, sky, packed = np.eye(d)[0], np.eye(d)[1], np.eye(d)[2], np.eye(d)[3]
+    f = np.empty((20, 60, d))
+    f[:] = white - 0.15 * side  # the snowbank right of the road
+    f[:, :24] = white - 0.15 * side + 0.2 * packed  # a level snowfield left of it, to the edge
+    f[:, 24:36] = white + 0.15 * side  # road, patch columns 24-35
+    f[:3] = sky
+    f = (f + 0.03 * rng.normal(size=f.shape)).astype(np.float32)
+    traj = np.zeros((40, 120), bool)
+    traj[30:, 54:66] = True  # patch columns 27-32, six wide: side negatives beyond 18 columns
+    lidar = np.zeros((40, 120), np.float32)
+    lidar[6:, 0:72] = 1.0  # the road and, wrongly, the whole level field left of it
+    lidar[:6] = np.nan  # the bank on the right: lidar background
+    shoulder = np.zeros((20, 60), bool)
+    shoulder[5:, 10:24] = True  # inside the side-negative limit: only the lidar speaks of it
+    road = np.zeros((20, 60), bool)
+    road[5:, 24:36] = True
+    cfg = LabelerConfig(min_refrence_feats=10, camera_positive_filter="none")
+    assert cfg.camera_trajectory_check  # the default
+    off = CameraLabeler(backbone=object(), config=cfg.replace(camera_trajectory_check=False),
+                        min_feats_rule="count").label_from_features(f, traj, lidar=lidar)
+    cam = CameraLabeler(backbone=object(), config=cfg, min_feats_rule="count")
+    on = cam.label_from_features(f, traj, lidar=lidar)
+    assert off.patch_label[shoulder].mean() > 0.8  # the camera copied the lidar's mistake
+    assert 0.35 < on.patch_label[shoulder].mean() < 0.6  # halfway down: the two disagree
+    assert on.patch_label[road].mean() > 0.85 and off.patch_label[road].mean() > 0.85
+    assert np.all(on.patch_label <= off.patch_label + 1e-6)  # the check only ever lowers
+    # the camera alone (no lidar) is the trajectory model itself: no check to apply
+    alone = CameraLabeler(backbone=object(), config=cfg, min_feats_rule="count")
+    a = alone.label_from_features(f, traj)
+    assert a.patch_label[shoulder].mean() < 0.2 and alone.check_model is None
+    # the trajectory model is remembered like the main one, and forgotten on reset
+    assert cam.check_model is not None
+    lost = cam.label_from_features(f, np.zeros_like(traj), lidar=lidar)
+    assert lost.source == "current" and 0.35 < lost.patch_label[shoulder].mean() < 0.6
+    cam.reset()
+    assert cam.check_model is None and cam.check_model_n == 0
 
 
 def test_trajectory_corridor_is_the_span_widened_by_k_widths():
@@ -915,7 +974,10 @@ def test_camera_taught_by_height_and_gradient_keeps_the_lane_only_the_height_cue
     f, traj, lidar, height, ego, lane, yard, banks = _height_only_scene()
     near = np.zeros_like(lane)
     near[8:] = True
-    base = LabelerConfig(min_refrence_feats=10)
+    # the trajectory check (a default) pinned off: the model taught by the trajectory alone
+    # does not call the oncoming lane road, so with the check the lane's height positives fall
+    # halfway back (0.67 here, docs/camera-tuning.md "A second opinion"); asserted at the end
+    base = LabelerConfig(min_refrence_feats=10, camera_trajectory_check=False)
 
     def label(h=height, **kw):
         cam = CameraLabeler(backbone=object(), config=base.replace(**kw), min_feats_rule="count")
@@ -929,6 +991,11 @@ def test_camera_taught_by_height_and_gradient_keeps_the_lane_only_the_height_cue
     assert on[yard & near].mean() < 0.1 and on[banks & near].mean() < 0.1
     assert on[ego & near].mean() > 0.9
     np.testing.assert_array_equal(label(h=None, camera_height_positives=-0.5), off)
+    # with the trajectory check too, the lane is halfway between: above the check alone (the
+    # height positives still count) and below the height positives alone
+    both = label(camera_height_positives=-0.5, camera_trajectory_check=True)
+    alone = label(camera_trajectory_check=True)
+    assert alone[lane & near].mean() < both[lane & near].mean() < 0.8
     with pytest.raises(Exception, match="camera_height_positives"):
         LabelerConfig(camera_height_positives=1.5)
     with pytest.raises(Exception, match="camera_height_positives_within"):

@@ -16,6 +16,7 @@ from roadtrace.labeler.pipeline import Autolabeler
 # measured: +0.0195 (0.809 vs 0.789; +0.023, 0.812, before the appearance filter and the side
 # negatives with a lidar teacher became defaults, docs/camera-tuning.md "At 1224x400"), +0.36
 MARGIN = {"small_suburb": 0.015, "full_countryside": 0.2}
+UNCHECKED = {"camera_trajectory_check": False}
 PAPER = {"camera_scoring": "prototype", "features_layers": ["stage4", "stage6"],
          "features_normalization": "imagenet"}
 
@@ -98,19 +99,37 @@ def full_countryside(tmp_path_factory):
                       width=1224, height=400)
 
 
+def _camera_alone_iou(path, overrides=None, backbone=None) -> float:
+    """IoU of the camera label as the autolabel makes it (taught by H+G), scored on its own."""
+    s = open_sequence(path, overrides=overrides)
+    lab = Autolabeler(s.config, crf=False, backbone=backbone)
+    total = Confusion(0, 0, 0)
+    for f in s:
+        total = total + confusion(np.nan_to_num(lab.label(f).camera, nan=0.0) > 0.5, f.gt_mask)
+    return total.scores()["iou"]
+
+
 @pytest.mark.parametrize("scene", ["small_suburb", "full_countryside"])
 def test_the_discriminant_beats_the_papers_prototype(scene, request, backbone):
     path = request.getfixturevalue(scene)
-    ious = {}
-    for name, s, bb in (("discriminant", open_sequence(path), backbone),
-                        ("prototype", open_sequence(path, overrides=PAPER), None)):
-        # the camera cue as the autolabel uses it (taught by H+G), scored on its own
-        lab = Autolabeler(s.config, crf=False, backbone=bb)
-        total = Confusion(0, 0, 0)
-        for f in s:
-            total = total + confusion(np.nan_to_num(lab.label(f).camera, nan=0.0) > 0.5, f.gt_mask)
-        ious[name] = total.scores()["iou"]
+    # the scorings compared as such: the trajectory check (a default, not part of either
+    # scoring) pinned off; with it, see test_the_trajectory_check_on_the_coarse_suburb
+    ious = {"discriminant": _camera_alone_iou(path, UNCHECKED, backbone),
+            "prototype": _camera_alone_iou(path, PAPER)}
     assert ious["discriminant"] > 0.75 and ious["discriminant"] > ious["prototype"] + MARGIN[scene], ious
+
+
+@pytest.mark.xfail(strict=True, reason="known cost of the trajectory check on a coarse grid "
+                   "(docs/camera-tuning.md 'A second opinion'): at 408x136 the model taught by the "
+                   "trajectory alone is weak (C 68.3) and halves the camera where it disagrees")
+def test_the_trajectory_check_on_the_coarse_suburb(small_suburb, backbone):
+    """With the check (the default), the camera label taught by H+G and scored alone on the
+    408x136 suburb falls from 0.81 to 0.76, below the paper's prototype (0.79), and the final
+    label C+H+G+CRF from 89.4 to 86.8 (`roadtrace ablation`).  Strict: when a change mends
+    this, the xfail fails and the default's cost here is to be measured again."""
+    assert open_sequence(small_suburb).config.camera_trajectory_check
+    checked = _camera_alone_iou(small_suburb, None, backbone)
+    assert checked > _camera_alone_iou(small_suburb, PAPER) + MARGIN["small_suburb"]
 
 
 def test_papers_method_is_available_by_config(small_suburb):

@@ -44,6 +44,14 @@ Options against copying the lidar's mistakes (docs/camera-tuning.md):
   l_lidar ~0.5, neither class) become positives where a model of the trajectory against the
   negatives scores them above a margin, near the trajectory.
 
+* ``trajectory_check`` (``camera_trajectory_check``, on by default): a second model, taught
+  by the trajectory alone (the C row's samples: the trajectory against the top rows and the
+  far sides), checks the lidar-taught label; where it calls a patch less road-like, the label
+  falls halfway to it, l_cam = min(l, (l + l_traj) / 2).  The lidar teaches the camera what
+  the lidar gets wrong (a level shoulder, a flush yard); the trajectory alone does not, so
+  where the two disagree the camera's confidence falls.  Where the trajectory-taught model
+  calls more road than the lidar-taught one, nothing changes.
+
 All functions are pure and vectorised; ``CameraLabeler`` (``labeler.camera.label``) holds the
 model of the last frame that had enough samples (the 200-rule, counted on the positives).
 """
@@ -226,6 +234,17 @@ def appearance_filter(features: np.ndarray, trajectory: np.ndarray, positive: np
     if which == "both":
         neg = neg & ~(s0 > 1.0 - margin)
     return pos, neg & ~pos
+
+
+def trajectory_check(label: np.ndarray, trajectory_label: np.ndarray) -> np.ndarray:
+    """min(l, (l + l_traj) / 2): the lidar-taught camera label, halfway down to the label of
+    the model taught by the trajectory alone where that one is lower.  Same-shape float arrays;
+    NaN (unknown) in either stays NaN."""
+    l = np.asarray(label, np.float32)
+    t = np.asarray(trajectory_label, np.float32)
+    if l.shape != t.shape:
+        raise CameraLabelError(f"trajectory_label: shape {t.shape} differs from the label's {l.shape}")
+    return np.minimum(l, np.float32(0.5) * (l + t)).astype(np.float32)
 
 
 def fit_ridge(X: np.ndarray, y: np.ndarray, ridge: float = 1e-2) -> np.ndarray:
