@@ -40,9 +40,9 @@ DEFAULT_FAMILIES = ("countryside", "suburb", "flat-shoulder", "low-shoulder", "f
 # NOFILTER pins the appearance filter and the side negatives with a lidar teacher off (as
 # they were before the 1224x400 runs), so every candidate named before them keeps its figures
 # whatever the defaults of those options.
-# UNCHECKED pins the camera's trajectory check off (a default since issue 12's last runs,
-# docs/camera-tuning.md "A second opinion"): "unchecked" is the defaults before it, and every
-# candidate named before it keeps its figures.
+# UNCHECKED pins the camera's trajectory check off (measured in issue 12's last runs and not a
+# default, docs/camera-tuning.md "A second opinion"; "check" turns it on), so every candidate
+# named before it keeps its figures whatever its default.
 UNCHECKED = dict(camera_trajectory_check=False)
 NOFILTER = dict(UNCHECKED, camera_positive_filter="none", camera_filter_margin=0.0,
                 camera_side_negatives=0.0)
@@ -50,7 +50,7 @@ OFF = dict(NOFILTER, camera_negative_margin=None)
 BEFORE = dict(OFF, height_downward_tolerance=None, camera_side_negatives_alone=0.0)
 CANDIDATES = {
     "default": {},
-    "unchecked": dict(UNCHECKED),
+    "check": dict(camera_trajectory_check=True),
     # the defaults before the 1224x400 runs (no appearance filter, no side negatives with a
     # lidar teacher): what "default" was in every table before docs/camera-tuning.md "At 1224x400"
     "unfiltered": dict(NOFILTER),

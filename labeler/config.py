@@ -152,12 +152,13 @@ class LabelerConfig:
     # (0: everywhere).  docs/camera-tuning.md "At 1224x400 (issue 12)".
     camera_height_positives: float | None = None
     camera_height_positives_within: float = 2.0
-    # A second opinion from the trajectory alone (labeler.camera.discriminant.trajectory_check):
+    # A second opinion from the trajectory (labeler.camera.discriminant.trajectory_check):
     # where a model taught by the trajectory alone (the C row's samples) calls a patch less
-    # road-like than the lidar-taught model, the camera label falls halfway to it.  Default
-    # since issue 12's last runs (docs/camera-tuning.md "A second opinion"): C+H+G+CRF higher
-    # in sum on the tuning and report seeds at 1224x400 and at 612x200; False: as before.
-    camera_trajectory_check: bool = True
+    # road-like than the lidar-taught model, the camera label falls halfway to it.  Off by
+    # default (docs/camera-tuning.md "A second opinion"): it raises C+H+G+CRF in sum on both
+    # protocol sizes and splits, but the labels lose recall and the predictor trained on them
+    # loses more (the predictor report 94.1 -> 92.7, gap to its autolabels -1.7 -> -2.8).
+    camera_trajectory_check: bool = False
     # --- 12. fusion --------------------------------------------------------------------------
     fusion_mode: str = "mean"  # "mean" (paper) | "confidence" (lidar weighs |2 l - 1|)
     # --- 13. dense CRF -----------------------------------------------------------------------

@@ -57,17 +57,16 @@ def test_candidates_keep_their_figures_when_the_defaults_move():
     from roadtrace.labeler.config import LabelerConfig
 
     base = LabelerConfig()
-    # since the trajectory check is a default: `unchecked` is the defaults before it (one field)
-    unchecked = base.replace(**CANDIDATES["unchecked"])
-    assert {k for k, v in asdict(base).items() if asdict(unchecked)[k] != v} == {"camera_trajectory_check"}
-    assert base.replace(**CANDIDATES["filter-m05+side3"]) == unchecked
-    for name, over in CANDIDATES.items():  # every candidate named before it pins it off
-        if name != "default":
+    # the trajectory check, not a default: `check` is the defaults with it (one field apart)
+    check = base.replace(**CANDIDATES["check"])
+    assert {k for k, v in asdict(base).items() if asdict(check)[k] != v} == {"camera_trajectory_check"}
+    assert base.replace(**CANDIDATES["filter-m05+side3"]) == base
+    for name, over in CANDIDATES.items():  # every other candidate pins it off
+        if name not in ("default", "check"):
             assert base.replace(**over).camera_trajectory_check is False, name
     unf = asdict(base.replace(**CANDIDATES["unfiltered"]))
     moved = {k for k, v in asdict(base).items() if unf[k] != v}
-    assert moved == {"camera_positive_filter", "camera_filter_margin", "camera_side_negatives",
-                     "camera_trajectory_check"}
+    assert moved == {"camera_positive_filter", "camera_filter_margin", "camera_side_negatives"}
     for name in ("before", "filter-m05", "margin0.1-in2", "margin-off", "height0", "side2"):
         cfg = base.replace(**CANDIDATES[name])
         assert cfg.camera_side_negatives == (2.0 if name == "side2" else 0.0), name

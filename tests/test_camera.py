@@ -782,8 +782,9 @@ def test_trajectory_check_lowers_what_only_the_lidar_called_road():
     shoulder[5:, 10:24] = True  # inside the side-negative limit: only the lidar speaks of it
     road = np.zeros((20, 60), bool)
     road[5:, 24:36] = True
-    cfg = LabelerConfig(min_refrence_feats=10, camera_positive_filter="none")
-    assert cfg.camera_trajectory_check  # the default
+    assert not LabelerConfig().camera_trajectory_check  # off by default
+    cfg = LabelerConfig(min_refrence_feats=10, camera_positive_filter="none",
+                        camera_trajectory_check=True)
     off = CameraLabeler(backbone=object(), config=cfg.replace(camera_trajectory_check=False),
                         min_feats_rule="count").label_from_features(f, traj, lidar=lidar)
     cam = CameraLabeler(backbone=object(), config=cfg, min_feats_rule="count")
@@ -796,12 +797,23 @@ def test_trajectory_check_lowers_what_only_the_lidar_called_road():
     alone = CameraLabeler(backbone=object(), config=cfg, min_feats_rule="count")
     a = alone.label_from_features(f, traj)
     assert a.patch_label[shoulder].mean() < 0.2 and alone.check_model is None
-    # the trajectory model is remembered like the main one, and forgotten on reset
-    assert cam.check_model is not None
+    # the trajectory model is fitted with the main one, on the same frame, and remembered with it
+    first = cam.check_model
+    assert first is not None
+    unknown = np.full_like(lidar, np.nan)  # no trajectory, no lidar: both models from memory
+    mem = cam.label_from_features(f, np.zeros_like(traj), lidar=unknown)
+    assert mem.source == "memory" and cam.check_model is first
+    np.testing.assert_allclose(mem.patch_label, on.patch_label, atol=1e-6)
+    # the main model refitted on a frame too poor for the trajectory model (no trajectory: the
+    # lidar alone teaches): no check, not an older frame's trajectory model, so a chunk's
+    # warm-up (which reloads the main model's frame) rebuilds exactly this state
     lost = cam.label_from_features(f, np.zeros_like(traj), lidar=lidar)
-    assert lost.source == "current" and 0.35 < lost.patch_label[shoulder].mean() < 0.6
+    assert lost.source == "current" and cam.check_model is None
+    assert lost.patch_label[shoulder].mean() > 0.8
+    cam.label_from_features(f, traj, lidar=lidar)
+    assert cam.check_model is not None
     cam.reset()
-    assert cam.check_model is None and cam.check_model_n == 0
+    assert cam.check_model is None
 
 
 def test_trajectory_corridor_is_the_span_widened_by_k_widths():
@@ -974,7 +986,7 @@ def test_camera_taught_by_height_and_gradient_keeps_the_lane_only_the_height_cue
     f, traj, lidar, height, ego, lane, yard, banks = _height_only_scene()
     near = np.zeros_like(lane)
     near[8:] = True
-    # the trajectory check (a default) pinned off: the model taught by the trajectory alone
+    # the trajectory check pinned off (its default too): the model taught by the trajectory alone
     # does not call the oncoming lane road, so with the check the lane's height positives fall
     # halfway back (0.67 here, docs/camera-tuning.md "A second opinion"); asserted at the end
     base = LabelerConfig(min_refrence_feats=10, camera_trajectory_check=False)

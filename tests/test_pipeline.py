@@ -63,14 +63,20 @@ def test_frame_without_trajectory_uses_the_remembered_prototype(seq):
     assert fresh.prototype_source == "none" and not fresh.mask.any()
 
 
-def test_warm_up_reproduces_a_sequential_run(seq):
-    lab = Autolabeler(seq.config)
+@pytest.mark.parametrize("check", [False, True])
+def test_warm_up_reproduces_a_sequential_run(seq, check):
+    lab = Autolabeler(seq.config.replace(camera_trajectory_check=check))
     sequential = [lab.label(f) for f in seq]
     lab.reset()
     assert lab.warm_up(seq, 3)
     resumed = lab.label(seq[3])
     np.testing.assert_array_equal(resumed.soft, sequential[3].soft)
     np.testing.assert_array_equal(resumed.mask, sequential[3].mask)
+    if check:  # the check's model is part of what the warm-up rebuilds: it moves the label
+        assert lab.camera.check_model is not None
+        plain = Autolabeler(seq.config.replace(camera_trajectory_check=False))
+        plain.warm_up(seq, 3)
+        assert np.abs(plain.label(seq[3]).soft - resumed.soft).max() > 0.05
 
 
 def test_batch_equals_one_by_one(seq):

@@ -17,6 +17,7 @@ from roadtrace.labeler.pipeline import Autolabeler
 # negatives with a lidar teacher became defaults, docs/camera-tuning.md "At 1224x400"), +0.36
 MARGIN = {"small_suburb": 0.015, "full_countryside": 0.2}
 UNCHECKED = {"camera_trajectory_check": False}
+CHECK = {"camera_trajectory_check": True}
 PAPER = {"camera_scoring": "prototype", "features_layers": ["stage4", "stage6"],
          "features_normalization": "imagenet"}
 
@@ -112,7 +113,7 @@ def _camera_alone_iou(path, overrides=None, backbone=None) -> float:
 @pytest.mark.parametrize("scene", ["small_suburb", "full_countryside"])
 def test_the_discriminant_beats_the_papers_prototype(scene, request, backbone):
     path = request.getfixturevalue(scene)
-    # the scorings compared as such: the trajectory check (a default, not part of either
+    # the scorings compared as such: the trajectory check (an option, not part of either
     # scoring) pinned off; with it, see test_the_trajectory_check_on_the_coarse_suburb
     ious = {"discriminant": _camera_alone_iou(path, UNCHECKED, backbone),
             "prototype": _camera_alone_iou(path, PAPER)}
@@ -123,12 +124,11 @@ def test_the_discriminant_beats_the_papers_prototype(scene, request, backbone):
                    "(docs/camera-tuning.md 'A second opinion'): at 408x136 the model taught by the "
                    "trajectory alone is weak (C 68.3) and halves the camera where it disagrees")
 def test_the_trajectory_check_on_the_coarse_suburb(small_suburb, backbone):
-    """With the check (the default), the camera label taught by H+G and scored alone on the
-    408x136 suburb falls from 0.81 to 0.76, below the paper's prototype (0.79), and the final
-    label C+H+G+CRF from 89.4 to 86.8 (`roadtrace ablation`).  Strict: when a change mends
-    this, the xfail fails and the default's cost here is to be measured again."""
-    assert open_sequence(small_suburb).config.camera_trajectory_check
-    checked = _camera_alone_iou(small_suburb, None, backbone)
+    """With the check (an option, off by default), the camera label taught by H+G and scored
+    alone on the 408x136 suburb falls from 0.81 to 0.76, below the paper's prototype (0.79),
+    and the final label C+H+G+CRF from 89.4 to 86.8 (`roadtrace ablation`).  Strict: when a
+    change mends this, the xfail fails and the option's cost here is to be measured again."""
+    checked = _camera_alone_iou(small_suburb, CHECK, backbone)
     assert checked > _camera_alone_iou(small_suburb, PAPER) + MARGIN["small_suburb"]
 
 

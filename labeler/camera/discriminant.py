@@ -44,7 +44,7 @@ Options against copying the lidar's mistakes (docs/camera-tuning.md):
   l_lidar ~0.5, neither class) become positives where a model of the trajectory against the
   negatives scores them above a margin, near the trajectory.
 
-* ``trajectory_check`` (``camera_trajectory_check``, on by default): a second model, taught
+* ``trajectory_check`` (``camera_trajectory_check``, off by default): a second model, taught
   by the trajectory alone (the C row's samples: the trajectory against the top rows and the
   far sides), checks the lidar-taught label; where it calls a patch less road-like, the label
   falls halfway to it, l_cam = min(l, (l + l_traj) / 2).  The lidar teaches the camera what

@@ -197,9 +197,9 @@ class CameraLabeler:
         )
         self.model: np.ndarray | None = None  # discriminant: (D + 1,) of the last good frame
         self.model_n = 0  # positive patches the remembered model was fitted on
-        # camera_trajectory_check: the model taught by the trajectory alone, remembered alike
+        # camera_trajectory_check: the model taught by the trajectory alone on the frame the
+        # main model was fitted on (None: that frame had too few samples for it)
         self.check_model: np.ndarray | None = None
-        self.check_model_n = 0
 
     @property
     def needs_lidar(self) -> bool:
@@ -224,15 +224,12 @@ class CameraLabeler:
         self.model = None
         self.model_n = 0
         self.check_model = None
-        self.check_model_n = 0
 
-    def _need(self, grid, n_mem: int | None = None) -> int:
-        """The patch count a frame on ``grid`` needs for a fresh reference, given the memory
-        (``n_mem``: what the remembered model was fitted on; default the main model's)."""
+    def _need(self, grid) -> int:
+        """The patch count a frame on ``grid`` needs for a fresh reference, given the memory."""
         c = self.config
         need_200 = min_feats_for_grid(c.min_refrence_feats, grid, self.min_feats_rule)
-        if n_mem is None:
-            n_mem = self.model_n if self.scoring == "discriminant" else self.memory.n_reference
+        n_mem = self.model_n if self.scoring == "discriminant" else self.memory.n_reference
         return reference_need(need_200, n_mem, c.camera_reference_rule, c.camera_min_patches,
                               c.camera_reference_fraction)
 
@@ -332,9 +329,11 @@ class CameraLabeler:
         grid = f.shape[:2]
         pos, neg = self._samples(traj, grid, lidar, f, height)
         n = int(pos.sum())
+        check = lidar is not None and self.config.camera_trajectory_check
         if n >= max(need, 1) and int(neg.sum()) >= max(need, 1):
             self.model = fit_discriminant(f, pos, neg, self.config.camera_ridge)
             self.model_n = n
+            self.check_model = self._fit_trajectory_alone(f, traj) if check else None
             source = "current"
         elif self.model is not None:
             source = "memory"
@@ -342,26 +341,22 @@ class CameraLabeler:
             return self._unknown(grid, shape, traj, "none", int(traj.sum()), need, n)
         s = ridge_score(f, self.model)
         lp_cam = discriminant_label(s)
-        if lidar is not None and self.config.camera_trajectory_check:
-            lp_traj = self._trajectory_alone(f, traj)
-            if lp_traj is not None:
-                lp_cam = trajectory_check(lp_cam, lp_traj)
+        if check and self.check_model is not None:
+            lp_cam = trajectory_check(lp_cam, discriminant_label(ridge_score(f, self.check_model)))
         return CameraLabel(upsample_patch_label(lp_cam, shape), lp_cam, s.astype(np.float32),
                            traj, source, int(traj.sum()), need, n)
 
-    def _trajectory_alone(self, f, traj) -> np.ndarray | None:
-        """(h, w) patch label of the model taught by the trajectory alone (the C row's
-        samples: the trajectory against the top rows and the far sides), fitted on this frame
-        when it has enough samples, else the remembered one; None when there is none."""
-        grid = f.shape[:2]
-        pos, neg = self._samples(traj, grid, None)
-        need = max(self._need(grid, self.check_model_n), 1)
-        if int(pos.sum()) >= need and int(neg.sum()) >= need:
-            self.check_model = fit_discriminant(f, pos, neg, self.config.camera_ridge)
-            self.check_model_n = int(pos.sum())
-        if self.check_model is None:
+    def _fit_trajectory_alone(self, f, traj) -> np.ndarray | None:
+        """The model taught by the trajectory alone (the C row's samples: the trajectory
+        against the top rows and the far sides) on the frame the main model is fitted on, or
+        None when it has fewer than ``camera_min_patches`` of either.  Fitted and remembered
+        with the main model, never on its own: what a chunk's warm-up reloads (the main
+        model's frame) is then all the check needs."""
+        pos, neg = self._samples(traj, f.shape[:2], None)
+        need = max(self.config.camera_min_patches, 1)
+        if int(pos.sum()) < need or int(neg.sum()) < need:
             return None
-        return discriminant_label(ridge_score(f, self.check_model))
+        return fit_discriminant(f, pos, neg, self.config.camera_ridge)
 
     @staticmethod
     def _unknown(grid, shape, traj, source, n, need, n_ref=-1) -> CameraLabel:
