@@ -81,9 +81,9 @@ CANDIDATES = {
     "margin0": dict(NOFILTER, camera_negative_margin=0.0, camera_negative_margin_within=0.0),
     "margin0.25": dict(NOFILTER, camera_negative_margin=0.25, camera_negative_margin_within=0.0),
     "margin0-in2": dict(NOFILTER, camera_negative_margin=0.0, camera_negative_margin_within=2.0),
-    "filter-m05+side2+margin": dict(UNCHECKED, camera_positive_filter="appearance", camera_filter_margin=-0.5,
-                                    camera_side_negatives=2.0, camera_negative_margin=0.1,
-                                    camera_negative_margin_within=2.0),
+    "filter-m05+side2+margin": dict(UNCHECKED, camera_positive_filter="appearance",
+                                    camera_filter_margin=-0.5, camera_side_negatives=2.0,
+                                    camera_negative_margin=0.1, camera_negative_margin_within=2.0),
     # side negatives 3 widths beside (2 put the far side of a wide road among the negatives on
     # coarse grids: the 408x136 suburb test sequence)
     "filter-m05+side3": dict(OFF, camera_positive_filter="appearance", camera_filter_margin=-0.5,

@@ -59,7 +59,8 @@ def test_candidates_keep_their_figures_when_the_defaults_move():
     base = LabelerConfig()
     # the trajectory check, not a default: `check` is the defaults with it (one field apart)
     check = base.replace(**CANDIDATES["check"])
-    assert {k for k, v in asdict(base).items() if asdict(check)[k] != v} == {"camera_trajectory_check"}
+    moved = {k for k, v in asdict(base).items() if asdict(check)[k] != v}
+    assert moved == {"camera_trajectory_check"}
     assert base.replace(**CANDIDATES["filter-m05+side3"]) == base
     for name, over in CANDIDATES.items():  # every other candidate pins it off
         if name not in ("default", "check"):

@@ -783,6 +783,8 @@ def test_trajectory_check_lowers_what_only_the_lidar_called_road():
     road = np.zeros((20, 60), bool)
     road[5:, 24:36] = True
     assert not LabelerConfig().camera_trajectory_check  # off by default
+    with pytest.raises(ConfigError, match="camera_trajectory_check: expected true/false"):
+        from_mapping({"camera_trajectory_check": "yes"})  # a params file's value
     cfg = LabelerConfig(min_refrence_feats=10, camera_positive_filter="none",
                         camera_trajectory_check=True)
     off = CameraLabeler(backbone=object(), config=cfg.replace(camera_trajectory_check=False),
