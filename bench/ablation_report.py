@@ -1,21 +1,33 @@
 """Sum the ablation of several sequences per scene kind (IoU of summed TP/FP/FN) into one table.
 
-    python -m bench.ablation_report OUT_DIR SEQ_DIR [SEQ_DIR ...]
+    python -m bench.ablation_report OUT_DIR SEQ_DIR [SEQ_DIR ...] [--params FILE]
 
 Runs ``run_ablation`` on each native sequence (grouped by the scene kind in its name:
 countryside / suburb), writes OUT_DIR/<seq>.json and prints the per-kind and combined tables.
+``--params`` lays a params file (YAML/JSON, the authors' names) over each sequence's own, as
+``roadtrace ablation --params`` does (e.g. ``camera_trajectory_check: true``).
 """
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
 
 
 def main(argv=None) -> int:
-    args = sys.argv[1:] if argv is None else argv
-    if len(args) < 2:
-        print(__doc__, file=sys.stderr)
+    p = argparse.ArgumentParser(prog="python -m bench.ablation_report", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("out", metavar="OUT_DIR")
+    p.add_argument("seqs", metavar="SEQ_DIR", nargs="+")
+    p.add_argument("--params", help="params file laid over every sequence's own")
+    a = p.parse_args(sys.argv[1:] if argv is None else argv)
+    from roadtrace.labeler.config import ConfigError, read_params
+
+    try:
+        overrides = read_params(a.params) if a.params else None
+    except (ConfigError, FileNotFoundError) as e:
+        print(f"--params: {e}", file=sys.stderr)
         return 2
     import torch
 
@@ -24,13 +36,13 @@ def main(argv=None) -> int:
     from roadtrace.labeler.metrics import scores
 
     torch.set_num_threads(2)
-    out = Path(args[0])
+    out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     groups: dict[str, dict[str, list[int]]] = {}  # kind -> row key -> [tp, fp, fn]
     frames: dict[str, int] = {}
     labels: dict[str, str] = {}  # row key -> the paper's row label
-    for d in args[1:]:
-        seq = open_sequence(d)
+    for d in a.seqs:
+        seq = open_sequence(d, overrides=overrides)
         res = run_ablation(seq, progress=False)
         (out / f"{Path(d).name}.json").write_text(json.dumps(res, indent=2))
         kind = "countryside" if "countryside" in seq.name or Path(d).name.startswith("c") else "suburb"

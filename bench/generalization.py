@@ -51,6 +51,8 @@ BEFORE = dict(OFF, height_downward_tolerance=None, camera_side_negatives_alone=0
 CANDIDATES = {
     "default": {},
     "check": dict(camera_trajectory_check=True),
+    # the second road segment past a median (labeler.segments, off by default) with today's camera
+    "segment": dict(second_segment=True),
     # the defaults before the 1224x400 runs (no appearance filter, no side negatives with a
     # lidar teacher): what "default" was in every table before docs/camera-tuning.md "At 1224x400"
     "unfiltered": dict(NOFILTER),
