@@ -46,8 +46,10 @@ class TrainConfig:
     confidence_weight: bool = False  # weight each pixel's loss by |2 x soft label - 1|
     precise_bn: int = 0  # >0: re-estimate BatchNorm statistics on this many batches per epoch
     # None: the weights of the last step are the model.  d in (0, 1): an exponential moving
-    # average of the weights (w_ema <- d w_ema + (1 - d) w after every step) is what is
-    # validated and saved (best.pt, last.pt); the raw weights go on training (last.pt keeps both).
+    # average of the weights (w_ema <- d_t w_ema + (1 - d_t) w after step t, d_t = min(d,
+    # (1 + t) / (10 + t)): a warm-up, so a short run is not averaged towards its initial weights)
+    # is what is validated and saved (best.pt, last.pt); the raw weights go on training
+    # (last.pt keeps both).
     ema_decay: float | None = None
     # --- input (paper: 1224x400) ------------------------------------------------------------
     height: int = 400

@@ -186,6 +186,16 @@ def resume_config(run_dir: str | Path) -> dict[str, Any]:
     return dict(ckpt["config"])
 
 
+def ema_decay_at(decay: float, step: int) -> float:
+    """The decay for the update after ``step`` earlier ones: min(decay, (1 + step) / (10 + step)),
+    the usual warm-up (TensorFlow's ExponentialMovingAverage with num_updates), so a short run's
+    average is not held at its initial weights (0.99 from the first step averages over ~100
+    steps; the demo's recipe has 48)."""
+    if step < 0:
+        raise ValueError(f"step: must be >= 0, got {step}")
+    return min(float(decay), (1.0 + step) / (10.0 + step))
+
+
 @torch.no_grad()
 def ema_update(ema: torch.nn.Module, model: torch.nn.Module, decay: float) -> None:
     """w_ema <- decay w_ema + (1 - decay) w for every parameter; buffers (BatchNorm
@@ -311,7 +321,7 @@ def train(config: TrainConfig, *, progress: bool = True,
                 group["lr"] = scheduled_lr(config.lr, global_step, total_steps, config.lr_schedule)
             optimizer.step()
             if ema is not None:
-                ema_update(ema, seg, config.ema_decay)
+                ema_update(ema, seg, ema_decay_at(config.ema_decay, global_step))
             global_step += 1
             step_losses.append(loss.item())
             bar.set_postfix(loss=f"{step_losses[-1]:.4f}")

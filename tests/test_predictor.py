@@ -344,6 +344,24 @@ def test_ema_update_is_the_moving_average_and_copies_buffers():
         TrainConfig(data=("d",), ema_decay=1.0)
 
 
+def test_ema_decay_warms_up_so_a_short_run_is_not_held_at_its_start():
+    """Without the warm-up, 0.99 over the demo's 48 steps kept 0.99^48 = 62 % of the initial
+    (random-head) weights: the predictor report gave 59.0 IoU against 94.1 without EMA."""
+    from roadtrace.predictor.train import ema_decay_at
+
+    assert ema_decay_at(0.99, 0) == pytest.approx(0.1)  # the first average is mostly the new weights
+    assert ema_decay_at(0.99, 10) == pytest.approx(11 / 20)
+    assert ema_decay_at(0.99, 10_000) == 0.99  # capped at the configured decay
+    d = [ema_decay_at(0.99, t) for t in range(48)]
+    assert all(a <= b for a, b in zip(d, d[1:]))
+    kept = 1.0
+    for x in d:
+        kept *= x  # what is left of the initial weights after the 48 steps
+    assert kept < 1e-3 < 0.99 ** 48
+    with pytest.raises(ValueError, match="step"):
+        ema_decay_at(0.99, -1)
+
+
 def test_training_with_ema_validates_and_saves_the_average_and_resumes_the_raw_weights(tmp_path):
     from torch.utils.data import DataLoader
 
