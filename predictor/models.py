@@ -35,6 +35,8 @@ from torchvision.models import segmentation as tv_seg
 from roadtrace.core.errors import RoadtraceError
 from roadtrace.core.registry import Registry
 from roadtrace.labeler.camera.efficientnet import NORMALIZATIONS as LITE_NORMALIZATIONS
+from roadtrace.labeler.camera.efficientnet import STAGE_CHANNELS as LITE_CHANNELS
+from roadtrace.labeler.camera.efficientnet import stage_ends as lite_stage_ends
 
 # ImageNet statistics of torchvision's backbones, applied to RGB in [0, 1].
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -153,11 +155,10 @@ class EfficientNetLite0Taps(nn.Module):
         net = EfficientNet.from_name("efficientnet-lite0", image_size=None)
         self._conv_stem, self._bn0, self._act = net._conv_stem, net._bn0, net._swish
         self._blocks = net._blocks
-        widths = [b._block_args.output_filters for b in self._blocks]
-        # the last block of stage 3 (40 channels, stride 8) feeds the low branch
-        self.low_index = max(i for i, w in enumerate(widths) if w == 40)
+        # the last block of stage 3 (stride 8) feeds the low branch; stage 7 (stride 32) the high
+        self.low_index = lite_stage_ends(self._blocks)["stage3"] - 1
         self.drop_connect_rate = float(drop_connect_rate)
-        self.low_channels, self.high_channels = 40, widths[-1]
+        self.low_channels, self.high_channels = LITE_CHANNELS["stage3"], LITE_CHANNELS["stage7"]
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         x = self._act(self._bn0(self._conv_stem(x)))
