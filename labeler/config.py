@@ -183,6 +183,11 @@ class LabelerConfig:
     scan_max_range: float | None = None  # m: drop returns beyond the sensor's range
 
     def __post_init__(self):
+        # Built in code or from a params file, every field is checked against its declared
+        # type (a list for a tuple, an integral float for an int are taken as such), so
+        # LabelerConfig(crf="yes") fails by name as a params file's crf: "yes" does.
+        for f in fields(self):
+            object.__setattr__(self, f.name, _coerce(f.name, str(f.type), getattr(self, f.name)))
         _validate(self)
 
     # -----------------------------------------------------------------------------------

@@ -267,6 +267,32 @@ def test_bad_params_name_the_key(tmp_path, text, match):
         load_params(p)
 
 
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(crf="yes"), "crf: expected true/false, got 'yes'"),
+    (dict(camera_trajectory_check=1), "camera_trajectory_check: expected true/false"),
+    (dict(min_refrence_feats=2.5), "min_refrence_feats: expected an integer"),
+    (dict(height_label_std="0.1"), "height_label_std: expected a number"),
+    (dict(camera_height_positives="0.2"), "camera_height_positives: expected a number"),
+    (dict(occlusion_policy=None), "occlusion_policy: may not be null"),
+    (dict(center_scan_loc=(1.0, 2.0)), "center_scan_loc: expected a list of 3 numbers"),
+])
+def test_a_config_built_in_code_is_type_checked_by_name(kwargs, match):
+    # The same checks as a params file's: before, LabelerConfig(crf="yes") was accepted and
+    # "yes" read as true wherever the code tested it.
+    with pytest.raises(ConfigError, match=match):
+        LabelerConfig(**kwargs)
+
+
+def test_a_config_built_in_code_takes_what_a_params_file_takes():
+    c = LabelerConfig(min_refrence_feats=150.0, height_label_std=1, features_layers=["stage3"],
+                      l_wheel_scan_loc=[1.9, 0.8, -1.73])
+    assert type(c.min_refrence_feats) is int and c.min_refrence_feats == 150
+    assert type(c.height_label_std) is float
+    assert c.features_layers == ("stage3",) and c.l_wheel_scan_loc == (1.9, 0.8, -1.73)
+    assert c == LabelerConfig().replace(min_refrence_feats=150, height_label_std=1.0,
+                                        features_layers=["stage3"], l_wheel_scan_loc=[1.9, 0.8, -1.73])
+
+
 def test_bad_frame_parts_name_the_field():
     with pytest.raises(FrameError, match="scan.ring: length"):
         Scan(np.zeros((3, 3)), np.zeros(2), 1)
