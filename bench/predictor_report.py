@@ -10,6 +10,9 @@ sequences, score autolabel and predictor on the *same* held-out frames of others
    sequence of the demo is the same bytes here.  Training and held-out seeds must differ.
 2. Autolabels all of them with the default configuration (``roadtrace autolabel``, the demo's
    ``autolabel_sequences``) under OUT/labels; a complete autolabel directory is reused.
+   ``--params FILE`` lays a labeler params file over the defaults: its labels go under
+   OUT/labels-STEM (STEM: the file's name without suffix) and its run is named ...-STEM, so
+   the same OUT compares configurations on the same synthesized sequences.
 3. Trains the embedded arch (the demo's: LR-ASPP on EfficientNet-Lite0 from its packaged
    ImageNet weights; batch 8, precise BN on 4 batches) on the *training* sequences' autolabels only (``predictor.train.train``) into
    OUT/runs/RUN.  The held-out autolabel dirs are its validation set, a monitor only: the
@@ -145,6 +148,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a("--every", type=float, default=6.0, help="metres between frames (default 6, the demo's)")
     a("--size", default="1224x400", help="synthetic image WIDTHxHEIGHT (default 1224x400, the demo's)")
     a("--workers", type=int, default=1, help="autolabel worker processes")
+    a("--params", default=None, metavar="FILE",
+      help="labeler params file over the defaults (labels in OUT/labels-STEM, run named ...-STEM)")
     a("--run", default=None, help="run name under OUT/runs (default: from the training options)")
     a("--arch", default=demo.EMBEDDED_ARCH, help=f"segmenter (default {demo.EMBEDDED_ARCH}, the demo's embedded arch)")
     a("--epochs", default="12", help="epochs (default 12, the demo's); N,M,...: train to N, score, "
@@ -189,6 +194,8 @@ def run_name(a) -> str:
         parts.append(f"lr{a.lr:g}")
     if a.seed:
         parts.append(f"s{a.seed}")
+    if a.params:
+        parts.append(Path(a.params).stem)
     return "-".join(parts)
 
 
@@ -205,7 +212,16 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     t0 = time.time()
     out = Path(a.out).resolve()
-    data, labels = out / "data", out / "labels"
+    params = None
+    if a.params:
+        from roadtrace.labeler.config import ConfigError, read_params
+
+        params = Path(a.params).resolve()
+        try:
+            read_params(params)  # a bad key or value is named before anything is made
+        except ConfigError as e:
+            raise SystemExit(f"--params: {e}") from None
+    data, labels = out / "data", out / ("labels" if params is None else f"labels-{params.stem}")
     train_specs, held_specs = parse_specs(a.train, "--train"), parse_specs(a.heldout, "--heldout")
     if {s for _, s in train_specs} & {s for _, s in held_specs}:
         raise SystemExit("--train and --heldout must use different seeds")
@@ -220,9 +236,9 @@ def main(argv=None) -> int:
     demo.synthesize_scenes(data, {n: (family_of[n], s, a.frames) for n, (_, s) in zip(train_names, train_specs)}
                            | {n: (family_of[n], s, a.heldout_frames) for n, (_, s) in zip(held_names, held_specs)},
                            a.every, size)
-    print("== autolabel (default configuration)", flush=True)
+    print(f"== autolabel ({'default configuration' if params is None else f'defaults with {params}'})", flush=True)
     todo = [n for n in train_names + held_names if not autolabel_complete(labels / n)]
-    demo.autolabel_sequences(data, labels, todo, a.workers)
+    demo.autolabel_sequences(data, labels, todo, a.workers, params)
 
     stages = parse_epochs(a.epochs)
     name = a.run or run_name(a)

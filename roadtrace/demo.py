@@ -64,10 +64,13 @@ def synthesize_scenes(data: Path, scenes: dict[str, tuple[str, int, int]], every
                   "--every", str(every), "--name", name, *size])
 
 
-def autolabel_sequences(data: Path, labels: Path, names: list[str], workers: int) -> None:
-    """``roadtrace autolabel`` DATA/NAME into LABELS/NAME (default configuration; resumes)."""
+def autolabel_sequences(data: Path, labels: Path, names: list[str], workers: int,
+                        params: Path | None = None) -> None:
+    """``roadtrace autolabel`` DATA/NAME into LABELS/NAME (default configuration, or a params
+    file's over it; resumes)."""
+    extra = ["--params", str(params)] if params is not None else []
     for name in names:
-        _run(["autolabel", str(data / name), "--out", str(labels / name), "--workers", str(workers)])
+        _run(["autolabel", str(data / name), "--out", str(labels / name), "--workers", str(workers), *extra])
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -115,6 +115,10 @@ def test_the_demos_synth_and_autolabel_steps(tmp_path, monkeypatch):
     demo.autolabel_sequences(tmp_path / "data", tmp_path / "labels", ["a", "b"], 2)
     assert [c[:4] for c in calls] == [["autolabel", str(tmp_path / "data" / n), "--out", str(tmp_path / "labels" / n)]
                                       for n in ("a", "b")]
+    calls.clear()
+    demo.autolabel_sequences(tmp_path / "data", tmp_path / "labels-chk", ["b"], 1, tmp_path / "chk.yaml")
+    assert calls == [["autolabel", str(tmp_path / "data" / "b"), "--out", str(tmp_path / "labels-chk" / "b"),
+                      "--workers", "1", "--params", str(tmp_path / "chk.yaml")]]
     # the demo's scenes were `--scene NAME`; `--family NAME` is the same world for both
     for scene in ("countryside", "suburb"):
         assert family_config(scene) == SceneConfig.for_scene(scene)
@@ -131,3 +135,34 @@ def test_auto_backbone_weights_are_the_packaged_imagenet_file_only_where_one_shi
     pr.add_arguments(p)
     a = p.parse_args(["out"])
     assert (a.arch, a.backbone_weights) == (demo.EMBEDDED_ARCH, "auto")
+
+
+def test_a_params_file_labels_into_its_own_folder_and_names_the_run(tmp_path, monkeypatch):
+    """--params FILE: the sequences are shared, the labels and the run are the file's own, so a
+    configuration is never scored on another's reused labels; a bad file stops everything
+    before a sequence is made."""
+    from roadtrace import demo
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("camera_trajectory_check: maybe\n")
+    calls = []
+    monkeypatch.setattr(demo, "_run", lambda cmd, log=None: calls.append(cmd) or "")
+    with pytest.raises(SystemExit, match="--params: .*camera_trajectory_check: expected true/false"):
+        pr.main([str(tmp_path / "out"), "--params", str(bad)])
+    assert calls == [] and not (tmp_path / "out").exists()
+
+    good = tmp_path / "chk.yaml"
+    good.write_text("camera_trajectory_check: true\n")
+    a = argparse.Namespace(epochs="12", width=612, height=200, arch="lraspp_efficientnet_lite0",
+                           lr_schedule="constant", label_target="hard", ema_decay=None, ignore_soft=None,
+                           confidence_weight=False, no_augment=False, lr=None, seed=0, params=str(good))
+    assert pr.run_name(a) == "lraspp_efficientnet_lite0-e12-612x200-chk"
+    out = _prepared(tmp_path / "out2")
+    seen = []
+    monkeypatch.setattr(demo, "autolabel_sequences", lambda data, labels, names, workers, params=None:
+                        seen.append((labels, names, params)) or (_ for _ in ()).throw(SystemExit("stop")))
+    with pytest.raises(SystemExit, match="stop"):
+        pr.main([str(out), "--train", "countryside:1", "--heldout", "suburb:2", "--frames", "8",
+                 "--heldout-frames", "4", "--params", str(good)])
+    # the default labels under out/labels are there, but not reused for the params file's run
+    assert seen == [(out / "labels-chk", ["countryside-1", "heldout-suburb-2"], good.resolve())]
