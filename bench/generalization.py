@@ -51,6 +51,17 @@ BEFORE = dict(OFF, height_downward_tolerance=None, camera_side_negatives_alone=0
 CANDIDATES = {
     "default": {},
     "check": dict(camera_trajectory_check=True),
+    # the check only where the trajectory-taught model calls the patch non-road (l_traj < 0.5)
+    "check-below0.5": dict(camera_trajectory_check=True, camera_trajectory_check_below=0.5),
+    "check-below0.3": dict(camera_trajectory_check=True, camera_trajectory_check_below=0.3),
+    # the lidar-negative margin of "margin0.1-in2" on today's defaults (its C+G row is what the
+    # margin gives a camera taught by the gradient cue alone)
+    "margin-now": dict(camera_negative_margin=0.1, camera_negative_margin_within=2.0),
+    # the same margin only for a camera taught by the gradient cue alone (the C+G row)
+    "gmargin0.1": dict(camera_gradient_negative_margin=0.1),
+    "gmargin0": dict(camera_gradient_negative_margin=0.0),
+    "gmargin-0.25": dict(camera_gradient_negative_margin=-0.25),
+    "gmargin-0.5": dict(camera_gradient_negative_margin=-0.5),
     # the second road segment past a median (labeler.segments, off by default) with today's camera
     "segment": dict(second_segment=True),
     # the defaults before the 1224x400 runs (no appearance filter, no side negatives with a

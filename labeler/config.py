@@ -142,6 +142,12 @@ class LabelerConfig:
     # (40 frames) C+H+G+CRF falls 94.1 -> 93.5 (both scene kinds): off by default.
     camera_negative_margin: float | None = None
     camera_negative_margin_within: float = 2.0
+    # The margin for a camera taught by the gradient cue alone (`--components camera,gradient`,
+    # the C+G row), used where camera_negative_margin is unset: there every lidar negative is a
+    # G step, and G steps on the road itself (ruts, the oncoming lane's tracks, the lane
+    # ridge).  With the height cue in the teacher a negative needs H to agree, so this does
+    # not apply (camera.label.CameraLabeler.negative_margin).
+    camera_gradient_negative_margin: float | None = None
     camera_negative_corridor: float = 0.0
     # Height-confident camera positives (issue 12, off: None).  With the H+G teacher a patch
     # where the height cue alone calls road (l_h >= camera_positive_threshold) but the
@@ -159,6 +165,9 @@ class LabelerConfig:
     # protocol sizes and splits, but the labels lose recall and the predictor trained on them
     # loses more (the predictor report 94.1 -> 92.7, gap to its autolabels -1.7 -> -2.8).
     camera_trajectory_check: bool = False
+    # The check lowers only where the trajectory-taught label is below this (1: wherever it is
+    # lower than the lidar-taught one; 0.5: only where it calls the patch non-road).
+    camera_trajectory_check_below: float = 1.0
     # --- 12. fusion --------------------------------------------------------------------------
     fusion_mode: str = "mean"  # "mean" (paper) | "confidence" (lidar weighs |2 l - 1|)
     # --- 13. dense CRF -----------------------------------------------------------------------
@@ -216,7 +225,7 @@ _POSITIVE = {
     "segment_height_tolerance",
 }
 _UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold",
-                  "camera_reference_fraction"}
+                  "camera_reference_fraction", "camera_trajectory_check_below"}
 _NON_NEGATIVE = {
     "height_filter_threshold", "distance_filter_threshold", "occlusion_filter_pixel_threshold",
     "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",

@@ -101,7 +101,9 @@ class Autolabeler:
         if CAMERA in self.components:
             from .camera.label import CameraLabeler
 
-            self.camera = CameraLabeler(backbone, self.config)  # scoring etc. from the config
+            # scoring etc. from the config; the lidar cues it learns from, for the rules that
+            # depend on them (camera_gradient_negative_margin)
+            self.camera = CameraLabeler(backbone, self.config, teacher=self.lidar_components)
 
     # ---------------------------------------------------------------------------------
     def reset(self) -> None:

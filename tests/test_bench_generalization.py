@@ -62,8 +62,10 @@ def test_candidates_keep_their_figures_when_the_defaults_move():
     moved = {k for k, v in asdict(base).items() if asdict(check)[k] != v}
     assert moved == {"camera_trajectory_check"}
     assert base.replace(**CANDIDATES["filter-m05+side3"]) == base
+    below = base.replace(**CANDIDATES["check-below0.5"])
+    assert {k for k, v in asdict(check).items() if asdict(below)[k] != v} == {"camera_trajectory_check_below"}
     for name, over in CANDIDATES.items():  # every other candidate pins it off
-        if name not in ("default", "check"):
+        if not name.startswith("check") and name != "default":
             assert base.replace(**over).camera_trajectory_check is False, name
     unf = asdict(base.replace(**CANDIDATES["unfiltered"]))
     moved = {k for k, v in asdict(base).items() if unf[k] != v}

@@ -756,6 +756,13 @@ def test_trajectory_check_is_halfway_down_where_the_trajectory_model_is_lower():
     assert np.isnan(out[3:]).all()  # unknown in either stays unknown
     with pytest.raises(Exception, match="trajectory_label"):
         trajectory_check(l, t[:3])
+    # below=0.5: only where the trajectory-taught model calls the patch non-road
+    l2 = np.array([0.9, 0.9, 0.9, np.nan], np.float32)
+    t2 = np.array([0.4, 0.6, 0.5, 0.2], np.float32)
+    out2 = trajectory_check(l2, t2, below=0.5)
+    np.testing.assert_allclose(out2[:3], [0.65, 0.9, 0.9])  # 0.6 and 0.5 only doubt: kept
+    assert np.isnan(out2[3])
+    np.testing.assert_allclose(trajectory_check(l2, t2)[:3], [0.65, 0.75, 0.7])  # below=1: all
 
 
 def test_trajectory_check_lowers_what_only_the_lidar_called_road():
@@ -915,6 +922,43 @@ def test_camera_taught_by_a_gradient_like_lidar_label_keeps_the_oncoming_lane():
         cam(base.replace(camera_negative_margin=0.0)).label_from_features(f, traj).patch_label)
     with pytest.raises(Exception, match="camera_negative_margin_within"):
         LabelerConfig(camera_negative_margin_within=-1.0)
+
+
+def test_the_gradient_margin_applies_only_to_a_camera_taught_by_the_gradient_cue_alone():
+    """camera_gradient_negative_margin: the same rule as camera_negative_margin, in force only
+    where the camera's teacher is G alone (the C+G row), whose negatives include G's steps on
+    the road; with H in the teacher, or no teacher said, nothing changes; an explicit
+    camera_negative_margin wins."""
+    f, traj, ego, lane, banks = _oncoming_lane_scene()
+    lidar = np.where(np.repeat(np.repeat(ego, 2, 0), 2, 1), 1.0, 0.0).astype(np.float32)
+    lidar[:16] = np.nan
+    near = np.zeros_like(lane)
+    near[8:] = True
+    base = LabelerConfig(min_refrence_feats=10, camera_gradient_negative_margin=0.0,
+                         camera_negative_margin_within=2.0)
+
+    def label(teacher, **kw):
+        cam = CameraLabeler(backbone=object(), config=base.replace(**kw), min_feats_rule="count",
+                            teacher=teacher)
+        return cam, cam.label_from_features(f, traj, lidar=lidar).patch_label
+
+    cam, g = label(("gradient",))
+    assert cam.negative_margin == 0.0 and g[lane & near].mean() > 0.7  # the lane is kept
+    assert g[banks & near].mean() < 0.2 and g[ego & near].mean() > 0.8
+    np.testing.assert_array_equal(g, label(None, camera_negative_margin=0.0,
+                                           camera_gradient_negative_margin=None)[1])  # the same rule
+    for teacher in (("height", "gradient"), ("height",), None):
+        cam, other = label(teacher)
+        assert cam.negative_margin is None, teacher
+        assert other[lane & near].mean() < 0.3, teacher  # learnt as background, as without it
+    assert label(("gradient",), camera_negative_margin=0.5)[0].negative_margin == 0.5
+    # the pipeline tells its camera which lidar cues teach it
+    from roadtrace.labeler.pipeline import Autolabeler
+
+    cfg = LabelerConfig(camera_gradient_negative_margin=0.1)
+    assert Autolabeler(cfg, components="camera,gradient", backbone=object()).camera.negative_margin == 0.1
+    for comps in ("camera,height,gradient", "camera,height", "camera"):
+        assert Autolabeler(cfg, components=comps, backbone=object()).camera.negative_margin is None, comps
 
 
 def _height_only_scene(seed=0):

@@ -221,7 +221,9 @@ def test_side_streets_are_flush_paved_like_the_road_cleared_and_not_ground_truth
                 assert np.abs(z - z_in).max() < 0.06  # flush: no curb, bank or ditch
         d_st = sg * (cs["edge"] + 5.0)
         street_alb.append(w.albedo(sm, d_st, np.full(len(sm), DRIVEWAY), sm, d_st, 0.01).mean())
-        d_rd = sg * (cs["edge"] - 0.3)  # the road beside it, outside the tyre tracks
+        # the road beside it, past its lighter loose-snow edge band (0.7 m) and outside the
+        # tyre tracks (0.3 m inside the edge, the band, matched the first streets by chance)
+        d_rd = sg * (cs["edge"] - 2.0)
         road_alb.append(w.albedo(sm, d_rd, np.full(len(sm), ROAD), sm, d_rd, 0.01).mean())
     # paved like the road: the street's albedo is the untracked road's, not a lot material's
     assert np.median(street_alb) == pytest.approx(np.median(road_alb), rel=0.25)
@@ -235,6 +237,28 @@ def test_side_streets_are_flush_paved_like_the_road_cleared_and_not_ground_truth
     assert dist.min() > 1.0
     # the original suburb has no side streets
     assert World(family_config("suburb"), 600.0, 4).side_streets == []
+
+
+def test_a_short_side_streets_recording_sees_a_side_street():
+    """The family is about side streets, so its first frames see one: the first street's mouth
+    lies 10-50 m past the first frame.  (It lay 60 m plus an exponential gap from the road's
+    start, and the protocol's 4-frame sequences of seeds 1 and 2 rendered, pixel for pixel, the
+    suburb of the same seed.)  Its flush mouth beyond the edge line is not ground truth, so the
+    image differs from the suburb's while the ground truth is the carriageway only."""
+    from roadtrace.datasets.synthetic.scene import S_FIRST
+
+    for seed in (1, 2, 3):
+        syn = Synthesizer(frames=4, every=6.0, seed=seed, width=408, height=136,
+                          config=family_config("side-streets"))
+        first = min(a for _, a, _ in syn.world.side_streets)
+        assert S_FIRST + 10.0 <= first <= S_FIRST + 50.0, seed
+        ref = Synthesizer(frames=4, every=6.0, seed=seed, width=408, height=136, config=family_config("suburb"))
+        a, b = syn.render(3), ref.render(3)  # the protocol's last frame
+        changed = np.abs(a.image.astype(int) - b.image.astype(int)).max(axis=2) > 30
+        assert changed.mean() > 0.01, seed  # the street (and the houses cleared beside it) show
+        # the side street is not road: what is road in the side-streets frame is road in the
+        # suburb's, wherever the image did not change (the street's mouth changes nothing in it)
+        assert not (a.gt_mask & ~b.gt_mask & ~changed).any(), seed
 
 
 def test_vibration_family_shakes_most_sweeps():

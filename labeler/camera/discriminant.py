@@ -50,7 +50,9 @@ Options against copying the lidar's mistakes (docs/camera-tuning.md):
   falls halfway to it, l_cam = min(l, (l + l_traj) / 2).  The lidar teaches the camera what
   the lidar gets wrong (a level shoulder, a flush yard); the trajectory alone does not, so
   where the two disagree the camera's confidence falls.  Where the trajectory-taught model
-  calls more road than the lidar-taught one, nothing changes.
+  calls more road than the lidar-taught one, nothing changes.  ``camera_trajectory_check_below``
+  b < 1 narrows it to the patches the trajectory-taught model calls less road than b
+  (l_traj < b): where it only doubts, the label stays.
 
 All functions are pure and vectorised; ``CameraLabeler`` (``labeler.camera.label``) holds the
 model of the last frame that had enough samples (the 200-rule, counted on the positives).
@@ -236,15 +238,17 @@ def appearance_filter(features: np.ndarray, trajectory: np.ndarray, positive: np
     return pos, neg & ~pos
 
 
-def trajectory_check(label: np.ndarray, trajectory_label: np.ndarray) -> np.ndarray:
-    """min(l, (l + l_traj) / 2): the lidar-taught camera label, halfway down to the label of
-    the model taught by the trajectory alone where that one is lower.  Same-shape float arrays;
-    NaN (unknown) in either stays NaN."""
+def trajectory_check(label: np.ndarray, trajectory_label: np.ndarray, below: float = 1.0) -> np.ndarray:
+    """min(l, (l + l_traj) / 2) where l_traj < ``below``, l elsewhere: the lidar-taught camera
+    label, halfway down to the label of the model taught by the trajectory alone where that one
+    is lower (and, with ``below`` < 1, calls the patch less road than ``below``).  Same-shape
+    float arrays; NaN (unknown) in either stays NaN."""
     l = np.asarray(label, np.float32)
     t = np.asarray(trajectory_label, np.float32)
     if l.shape != t.shape:
         raise CameraLabelError(f"trajectory_label: shape {t.shape} differs from the label's {l.shape}")
-    return np.minimum(l, np.float32(0.5) * (l + t)).astype(np.float32)
+    checked = np.minimum(l, np.float32(0.5) * (l + t))
+    return np.where(t >= np.float32(below), l, checked).astype(np.float32)
 
 
 def fit_ridge(X: np.ndarray, y: np.ndarray, ridge: float = 1e-2) -> np.ndarray:

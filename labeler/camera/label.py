@@ -37,6 +37,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from roadtrace.core.components import GRADIENT
+
 from ..config import CAMERA_SCORINGS  # listed once, in config
 from .discriminant import (
     appearance_filter,
@@ -170,7 +172,8 @@ class CameraLabeler:
 
     def __init__(self, backbone=None, config=None, scoring: str | None = None,
                  min_patch_fraction: float = 0.5, min_feats_rule: str = "fraction",
-                 kmeans_k: int = 4, knn_k: int = 10, max_reference: int = 1024):
+                 kmeans_k: int = 4, knn_k: int = 10, max_reference: int = 1024,
+                 teacher: tuple[str, ...] | None = None):
         if config is None:
             from roadtrace.labeler.config import LabelerConfig
 
@@ -185,6 +188,9 @@ class CameraLabeler:
         if not 0 < min_patch_fraction <= 1:
             raise CameraLabelError(f"min_patch_fraction: must be in (0, 1], got {min_patch_fraction}")
         self.config = config
+        # the lidar cues whose label is passed as ``lidar=`` (the pipeline's lidar components;
+        # None: not said, so no teacher-specific rule applies)
+        self.teacher = None if teacher is None else tuple(teacher)
         self._backbone = backbone
         self.scoring = scoring
         self.min_patch_fraction = float(min_patch_fraction)
@@ -217,6 +223,17 @@ class CameraLabeler:
                 batch_size=c.features_batch_size, **backbone_options(c),
             )
         return self._backbone
+
+    @property
+    def negative_margin(self) -> float | None:
+        """The lidar-negative margin in force: ``camera_negative_margin`` where set, else
+        ``camera_gradient_negative_margin`` for a camera taught by the gradient cue alone."""
+        c = self.config
+        if c.camera_negative_margin is not None:
+            return c.camera_negative_margin
+        if self.teacher == (GRADIENT,):
+            return c.camera_gradient_negative_margin
+        return None
 
     def reset(self) -> None:
         """Forget the remembered reference (a new sequence starts)."""
@@ -304,7 +321,8 @@ class CameraLabeler:
             pos, neg = appearance_filter(features, traj, pos, neg, c.camera_ridge,
                                          c.camera_filter_margin, c.camera_positive_filter,
                                          c.camera_min_patches)
-        if c.camera_negative_corridor <= 0 and c.camera_negative_margin is None:
+        margin = self.negative_margin
+        if c.camera_negative_corridor <= 0 and margin is None:
             return pos, neg
         # the negatives no lidar cue gave: the top rows and the far sides
         top = training_patches(traj, None, top_rows=c.camera_negative_top_rows)[1]
@@ -315,12 +333,12 @@ class CameraLabeler:
         kept = by_lidar
         if c.camera_negative_corridor > 0:
             kept = kept & ~trajectory_corridor(traj, c.camera_negative_corridor)
-        if features is not None and c.camera_negative_margin is not None:
+        if features is not None and margin is not None:
             clean = (top | side_negatives(traj, max(k, c.camera_side_negatives_alone))) & ~pos
             within = (trajectory_corridor(traj, c.camera_negative_margin_within)
                       if c.camera_negative_margin_within > 0 else np.ones_like(kept))
             kept = (kept & ~within) | lidar_negative_filter(
-                features, traj, kept & within, clean, c.camera_ridge, c.camera_negative_margin,
+                features, traj, kept & within, clean, c.camera_ridge, margin,
                 c.camera_min_patches)
         neg = (neg & ~by_lidar) | kept
         return pos, neg
@@ -342,7 +360,8 @@ class CameraLabeler:
         s = ridge_score(f, self.model)
         lp_cam = discriminant_label(s)
         if check and self.check_model is not None:
-            lp_cam = trajectory_check(lp_cam, discriminant_label(ridge_score(f, self.check_model)))
+            lp_cam = trajectory_check(lp_cam, discriminant_label(ridge_score(f, self.check_model)),
+                                      self.config.camera_trajectory_check_below)
         return CameraLabel(upsample_patch_label(lp_cam, shape), lp_cam, s.astype(np.float32),
                            traj, source, int(traj.sum()), need, n)
 

@@ -62,7 +62,7 @@ class Synthesizer:
         self.lidar_model = lidar or LidarModel()
         self.camera_model = camera or CameraModel(width=width, height=height)
         length = S_FIRST + (frames - 1) * every + CAMERA_RANGE + 20.0
-        self.world = World(self.config, length, self.seed)
+        self.world = World(self.config, length, self.seed, first_frame_s=S_FIRST)
         self.drive: Drive = drive(self.world, self.n_frames, self.every, self.seed, S_FIRST,
                                   lidar_height=self.lidar_model.height)
         self.look = Look.draw(np.random.default_rng([self.seed, 4]), self.config.weather)

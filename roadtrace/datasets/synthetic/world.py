@@ -212,11 +212,16 @@ class World:
     DS = 0.5  # centreline sample spacing, m
     DT = 0.1  # cross-section table spacing, m
 
-    def __init__(self, cfg: SceneConfig, length: float, seed: int):
+    def __init__(self, cfg: SceneConfig, length: float, seed: int, first_frame_s: float = 0.0):
+        """``first_frame_s``: arc length of the recording's first frame (the scene's), so that
+        what a family is about (a side street) lies where the first frames see it."""
         if length < 50:
             raise ValueError(f"length: world must be at least 50 m long, got {length}")
+        if not 0.0 <= first_frame_s < length:
+            raise ValueError(f"first_frame_s: must lie in [0, length {length}), got {first_frame_s}")
         self.cfg = cfg
         self.length = float(length)
+        self.first_frame_s = float(first_frame_s)
         streams = Streams(seed, 1)
         rng = streams("main")
         self.n = int(np.ceil(length / self.DS)) + 2
@@ -476,10 +481,14 @@ class World:
     def _side_streets(self, rng, drv):
         """Crossing side streets: 6-9 m wide, running 40-80 m away from the road, flush with it
         (no curb, bank or ditch), paved like the road itself (``mat`` 0 on a flush lot), the
-        trees and forest cleared; with ``crossroads_prob`` one on the other side too."""
+        trees and forest cleared; with ``crossroads_prob`` one on the other side too.  The
+        first one's mouth lies 10-50 m past the first frame (so a short recording of the
+        family sees one: before, the first lay 60 m + an exponential gap from the road's
+        start, and the generalization protocol's 4-frame sequences showed none), the others
+        follow at ``side_streets_per_km``."""
         s = self.st
         gap = 1000.0 / self.cfg.side_streets_per_km
-        pos = 60.0 + rng.exponential(gap)
+        pos = max(60.0, self.first_frame_s + 10.0) + rng.uniform(0.0, 40.0)
         while pos < self.length - 40.0:
             w = rng.uniform(6.0, 9.0)
             sides = [int(rng.integers(2))]
