@@ -349,7 +349,11 @@ def test_cli_end_to_end_and_ray_only_when_used(seqs, sequential, tmp_path):
     r = subprocess.run(exe + ["--list", str(lst), "--out", str(tmp_path / "o"), "--params", str(params),
                               "--workers", "2", "--num-cpus", "2", "--object-store-mb", "80",
                               "--report-s", "0"],
-                       capture_output=True, text=True, cwd=REPO, env=dict(os.environ, OMP_NUM_THREADS="1"))
+                       capture_output=True, text=True, cwd=REPO, env=dict(os.environ))
+    # (the workers inherit this process's OMP_NUM_THREADS, as the in-process runs above do: the
+    # reference's numpy BLAS runs on that many threads, and on some CPUs OpenBLAS sums a ridge
+    # fit's products in another order on 1 thread than on 2, one grey level in a few soft
+    # pixels; forcing 1 here made the bytes differ under `make test`, OMP_NUM_THREADS=2)
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert summary["labelled"] == 12 and summary["failed"] == []
