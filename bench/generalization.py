@@ -43,13 +43,17 @@ DEFAULT_FAMILIES = ("countryside", "suburb", "flat-shoulder", "low-shoulder", "f
 # UNCHECKED pins the camera's trajectory check off (measured in issue 12's last runs and not a
 # default, docs/camera-tuning.md "A second opinion"; "check" turns it on), so every candidate
 # named before it keeps its figures whatever its default.
-UNCHECKED = dict(camera_trajectory_check=False)
+# It pins the gradient-only teacher's margin off too (camera_gradient_negative_margin, a
+# default since; it moves only the C+G row): "gmargin*" set it.
+UNCHECKED = dict(camera_trajectory_check=False, camera_gradient_negative_margin=None)
 NOFILTER = dict(UNCHECKED, camera_positive_filter="none", camera_filter_margin=0.0,
                 camera_side_negatives=0.0)
 OFF = dict(NOFILTER, camera_negative_margin=None)
 BEFORE = dict(OFF, height_downward_tolerance=None, camera_side_negatives_alone=0.0)
 CANDIDATES = {
     "default": {},
+    # the defaults without the gradient-only teacher's margin (the C+G row before it)
+    "gmargin-off": dict(camera_gradient_negative_margin=None),
     "check": dict(camera_trajectory_check=True),
     # the check only where the trajectory-taught model calls the patch non-road (l_traj < 0.5)
     "check-below0.5": dict(camera_trajectory_check=True, camera_trajectory_check_below=0.5),
@@ -62,6 +66,7 @@ CANDIDATES = {
     "gmargin0": dict(camera_gradient_negative_margin=0.0),
     "gmargin-0.25": dict(camera_gradient_negative_margin=-0.25),
     "gmargin-0.5": dict(camera_gradient_negative_margin=-0.5),
+    "gmargin-1": dict(camera_gradient_negative_margin=-1.0),
     # the second road segment past a median (labeler.segments, off by default) with today's camera
     "segment": dict(second_segment=True),
     # the defaults before the 1224x400 runs (no appearance filter, no side negatives with a

@@ -146,8 +146,12 @@ class LabelerConfig:
     # the C+G row), used where camera_negative_margin is unset: there every lidar negative is a
     # G step, and G steps on the road itself (ruts, the oncoming lane's tracks, the lane
     # ridge).  With the height cue in the teacher a negative needs H to agree, so this does
-    # not apply (camera.label.CameraLabeler.negative_margin).
-    camera_gradient_negative_margin: float | None = None
+    # not apply (camera.label.CameraLabeler.negative_margin).  -1 (within 2 widths: a G
+    # negative near the trajectory is kept only where it looks at least as unlike the
+    # trajectory as the top rows and far sides do), chosen on the tuning seeds at both protocol
+    # sizes (docs/camera-tuning.md "C+G above G"): C+G 74.1 -> 84.9 at 1224x400, 69.3 -> 79.5
+    # at 612x200, above G on every family; no other row moves.  None: off.
+    camera_gradient_negative_margin: float | None = -1.0
     camera_negative_corridor: float = 0.0
     # Height-confident camera positives (issue 12, off: None).  With the H+G teacher a patch
     # where the height cue alone calls road (l_h >= camera_positive_threshold) but the

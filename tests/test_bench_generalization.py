@@ -61,7 +61,10 @@ def test_candidates_keep_their_figures_when_the_defaults_move():
     check = base.replace(**CANDIDATES["check"])
     moved = {k for k, v in asdict(base).items() if asdict(check)[k] != v}
     assert moved == {"camera_trajectory_check"}
-    assert base.replace(**CANDIDATES["filter-m05+side3"]) == base
+    # (older candidates pin the gradient-only teacher's margin off: it moves only C+G)
+    assert base.replace(**CANDIDATES["filter-m05+side3"]) == base.replace(camera_gradient_negative_margin=None)
+    assert base.camera_gradient_negative_margin == -1.0
+    assert base.replace(**CANDIDATES["gmargin-1"]) == base
     below = base.replace(**CANDIDATES["check-below0.5"])
     assert {k for k, v in asdict(check).items() if asdict(below)[k] != v} == {"camera_trajectory_check_below"}
     for name, over in CANDIDATES.items():  # every other candidate pins it off
@@ -69,7 +72,8 @@ def test_candidates_keep_their_figures_when_the_defaults_move():
             assert base.replace(**over).camera_trajectory_check is False, name
     unf = asdict(base.replace(**CANDIDATES["unfiltered"]))
     moved = {k for k, v in asdict(base).items() if unf[k] != v}
-    assert moved == {"camera_positive_filter", "camera_filter_margin", "camera_side_negatives"}
+    assert moved == {"camera_positive_filter", "camera_filter_margin", "camera_side_negatives",
+                     "camera_gradient_negative_margin"}
     for name in ("before", "filter-m05", "margin0.1-in2", "margin-off", "height0", "side2"):
         cfg = base.replace(**CANDIDATES[name])
         assert cfg.camera_side_negatives == (2.0 if name == "side2" else 0.0), name

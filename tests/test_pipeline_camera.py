@@ -57,6 +57,24 @@ def test_ablation_camera_rows_are_the_autolabel_output(seq, backbone):
         assert (abl[name]["tp"], abl[name]["fp"], abl[name]["fn"]) == (c.tp, c.fp, c.fn), name
 
 
+def test_the_camera_taught_by_the_gradient_cue_adds_to_it_on_the_coarse_suburb(seq, backbone):
+    """The paper's Table 1 pairing C+G > G, on the 408x136 suburb (a coarse patch grid): G's
+    steps on the road (ruts, the oncoming lane's tracks) were the camera's negatives and the
+    mean with G lost road G alone had (C+G 69.7 against G 76.1).  The gradient-only teacher's
+    margin (the default) keeps the camera from learning them: C+G above G; without it, below."""
+    rows = tuple(r for r in ROWS if r.label in ("G", "C+G"))
+
+    def iou(cfg):
+        out = run_ablation(seq, cfg, backbone=backbone, rows=rows, progress=False)["rows"]
+        return {v["label"]: v["iou"] for v in out.values()}
+
+    on = iou(seq.config)
+    assert seq.config.camera_gradient_negative_margin == -1.0
+    assert on["C+G"] > on["G"] + 0.005
+    off = iou(seq.config.replace(camera_gradient_negative_margin=None))
+    assert off["G"] == on["G"] and off["C+G"] < off["G"] - 0.03
+
+
 def test_camera_learns_only_from_the_lidar_cues_it_is_fused_with(seq, backbone):
     from roadtrace.labeler.camera.label import CameraLabeler
     from roadtrace.labeler.lidar import lidar_labels
