@@ -383,13 +383,11 @@ def from_mapping(params: Mapping[str, Any], base: LabelerConfig | None = None) -
     if not isinstance(params, Mapping):
         raise ConfigError(f"params: expected a mapping of names to values, got {type(params).__name__}")
     base = base or LabelerConfig()
-    known = {f.name: f for f in fields(LabelerConfig)}
-    updates = {}
-    for key, value in params.items():
+    known = {f.name for f in fields(LabelerConfig)}
+    for key in params:
         if key not in known:
             raise ConfigError(f"{key}: unknown parameter (known: {', '.join(sorted(known))})")
-        updates[key] = _coerce(key, str(known[key].type), value)
-    return dataclasses.replace(base, **updates)
+    return dataclasses.replace(base, **params)  # __post_init__ type-checks every value, by name
 
 
 def read_params(path: str | Path) -> dict[str, Any]:

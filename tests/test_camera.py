@@ -892,15 +892,23 @@ def test_lidar_negative_filter_drops_only_the_negatives_that_look_like_the_traje
         lidar_negative_filter(f, traj, lidar_neg, np.zeros_like(clean), min_patches=16), lidar_neg)
 
 
+def _oncoming_lane_teacher():
+    """_oncoming_lane_scene with a G-like lidar label (2 x 2 pixels per patch): known in pixel
+    rows 16-39 (patch rows 8-19, ``near``), the ego lane road, the rest -- the oncoming lane
+    included -- background."""
+    f, traj, ego, lane, banks = _oncoming_lane_scene()
+    lidar = np.where(np.repeat(np.repeat(ego, 2, 0), 2, 1), 1.0, 0.0).astype(np.float32)
+    lidar[:16] = np.nan
+    near = np.zeros_like(lane)
+    near[8:] = True
+    return f, traj, ego, lane, banks, lidar, near
+
+
 def test_camera_taught_by_a_gradient_like_lidar_label_keeps_the_oncoming_lane():
     """The G cue calls the oncoming lane's tracks non-road with confidence.  Without the
     margin (the default) the camera learns it as background; with it the camera labels the lane road and
     the banks still background; a corridor too narrow to reach the lane changes nothing."""
-    f, traj, ego, lane, banks = _oncoming_lane_scene()
-    lidar = np.where(np.repeat(np.repeat(ego, 2, 0), 2, 1), 1.0, 0.0).astype(np.float32)
-    lidar[:16] = np.nan  # the lidar knows rows 8-19; ego lane road, the rest background
-    near = np.zeros_like(lane)
-    near[8:] = True
+    f, traj, ego, lane, banks, lidar, near = _oncoming_lane_teacher()
     base = LabelerConfig(min_refrence_feats=10, camera_negative_margin=None)
 
     def label(**kw):
@@ -929,11 +937,7 @@ def test_the_gradient_margin_applies_only_to_a_camera_taught_by_the_gradient_cue
     where the camera's teacher is G alone (the C+G row), whose negatives include G's steps on
     the road; with H in the teacher, or no teacher said, nothing changes; an explicit
     camera_negative_margin wins."""
-    f, traj, ego, lane, banks = _oncoming_lane_scene()
-    lidar = np.where(np.repeat(np.repeat(ego, 2, 0), 2, 1), 1.0, 0.0).astype(np.float32)
-    lidar[:16] = np.nan
-    near = np.zeros_like(lane)
-    near[8:] = True
+    f, traj, ego, lane, banks, lidar, near = _oncoming_lane_teacher()
     base = LabelerConfig(min_refrence_feats=10, camera_gradient_negative_margin=0.0,
                          camera_negative_margin_within=2.0)
 
