@@ -140,7 +140,7 @@ def test_family_configs_apply_their_overrides_and_reject_unknown_names():
         family_config("countryside", shoulder="cliff")
 
 
-def test_lidar_layouts_and_camera_field_of_view_are_parameters(tmp_path):
+def test_lidar_layouts_and_camera_field_of_view_are_parameters(tmp_path, capsys):
     assert {k: len(v) for k, v in LIDARS.items()} == {"vlp16": 16, "vlp32c": 32, "hdl64e": 64, "os128": 128}
     for el in LIDARS.values():
         assert np.all(np.diff(el) > 0)
@@ -158,7 +158,10 @@ def test_lidar_layouts_and_camera_field_of_view_are_parameters(tmp_path):
     # 60 degrees across: f = (W / 2) / tan(30 deg)
     assert fr.calib.K[0, 0] == pytest.approx(100.0 / np.tan(np.radians(30.0)), rel=1e-6)
     assert seq.name == "flat-shoulder-2"
+    capsys.readouterr()
     assert main(["synth", str(tmp_path / "bad"), "--fov", "10", "--frames", "1", "--quiet"]) == 2
+    assert "fov: must lie in [30, 120] degrees, got 10" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
 
 
 def test_lidar_mounting_height_is_a_parameter_the_sequence_records(tmp_path):

@@ -40,11 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import math
-
-    from .camera import CameraModel
-    from .lidar import LIDARS, MOUNT_HEIGHTS, LidarModel
-    from .scene import Synthesizer
+    from .scene import Synthesizer, sensor_models
     from .world import SceneConfig, family_config
 
     if args.frames < 1:
@@ -62,16 +58,10 @@ def run(args: argparse.Namespace) -> int:
             cfg = family_config(args.family, **overrides)
         else:
             cfg = SceneConfig.for_scene(args.scene, **overrides)
-        if args.fov is not None and not 30.0 <= args.fov <= 120.0:
-            raise ValueError(f"--fov: must lie in [30, 120] degrees, got {args.fov}")
-        focal = 640.0 if args.fov is None else 612.0 / math.tan(math.radians(args.fov) / 2)
-        camera = CameraModel(width=args.width, height=args.height, focal=focal,
-                             position=(0.5, 0.0, float(args.camera_z)))
+        lidar, camera = sensor_models(args.lidar, args.lidar_height, args.fov, args.camera_z,
+                                      args.width, args.height)
         syn = Synthesizer(cfg.scene, frames=args.frames, seed=args.seed, every=args.every,
-                          config=cfg, camera=camera,
-                          lidar=LidarModel(elevations=LIDARS[args.lidar],
-                                           height=MOUNT_HEIGHTS[args.lidar] if args.lidar_height is None
-                                           else args.lidar_height))
+                          config=cfg, camera=camera, lidar=lidar)
     except ValueError as e:
         print(f"synth: {e}", file=sys.stderr)
         return 2

@@ -14,7 +14,7 @@ import numpy as np
 
 from roadtrace.labeler.frame import Calibration, Frame, OriginPoints, PoseStream, Scan
 from . import props
-from .camera import CameraModel, CameraView, Look, render
+from .camera import BASE_W, CameraModel, CameraView, Look, render
 from .lidar import LidarModel, LidarReturns, simulate_scan
 from .poses import GNSS2LIDAR, LIDAR_HEIGHT, Drive, drive
 from .world import SDGrid, SceneConfig, World
@@ -22,6 +22,27 @@ from .world import SDGrid, SceneConfig, World
 S_FIRST = 150.0  # m of road before the first frame (the lidar sees behind too)
 CAMERA_RANGE = 320.0
 LIDAR_REACH = 165.0
+
+
+def sensor_models(lidar: str = "vlp32c", lidar_height: float | None = None, fov: float | None = None,
+                  camera_z: float = -0.3, width: int = 1224, height: int = 400) -> tuple[LidarModel, CameraModel]:
+    """The lidar and camera of ``roadtrace synth --lidar --lidar-height --fov --camera-z --width
+    --height``: a beam layout of ``LIDARS`` at its mounting height (``MOUNT_HEIGHTS``, or
+    ``lidar_height``), a camera of horizontal field of view ``fov`` degrees (30-120; None: f =
+    640 px at 1224 wide, 87 degrees) at ``camera_z`` m relative to the lidar.  A bad value
+    raises ValueError naming the argument."""
+    import math
+
+    from .lidar import LIDARS, MOUNT_HEIGHTS
+
+    if lidar not in LIDARS:
+        raise ValueError(f"lidar: unknown beam layout {lidar!r} (known: {', '.join(LIDARS)})")
+    if fov is not None and not 30.0 <= fov <= 120.0:
+        raise ValueError(f"fov: must lie in [30, 120] degrees, got {fov}")
+    focal = 640.0 if fov is None else (BASE_W / 2) / math.tan(math.radians(fov) / 2)  # px at BASE_W wide
+    camera = CameraModel(width=width, height=height, focal=focal, position=(0.5, 0.0, float(camera_z)))
+    return LidarModel(elevations=LIDARS[lidar],
+                      height=MOUNT_HEIGHTS[lidar] if lidar_height is None else float(lidar_height)), camera
 
 
 @dataclass
