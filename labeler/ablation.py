@@ -124,7 +124,8 @@ def row_labelers(rows, cfg: LabelerConfig, backbone=None) -> tuple[list, object]
 
 def run_ablation(seq, cfg: LabelerConfig | None = None, backbone=None, rows=ROWS,
                  progress: bool = True, batch: int = 4) -> dict:
-    """Confusion counts summed over frames with ground truth, and the scores, per row."""
+    """Confusion counts summed over frames with ground truth, and the scores, per row; each
+    row's ``frames`` lists the [tp, fp, fn] of every frame with ground truth, in order."""
     cfg = cfg or seq.config
     rows = tuple(rows)
     keys = [r.key for r in rows]
@@ -132,6 +133,7 @@ def run_ablation(seq, cfg: LabelerConfig | None = None, backbone=None, rows=ROWS
         raise ValueError(f"rows: a row is listed twice in {keys}")
     labelers, backbone = row_labelers(rows, cfg, backbone)
     counts = {r.key: Confusion(0, 0, 0) for r in rows}
+    per_frame = {r.key: [] for r in rows}  # [tp, fp, fn] of each frame with ground truth
     n = 0
     bar = _bar(len(seq), progress)
     t0 = time.perf_counter()
@@ -148,10 +150,13 @@ def run_ablation(seq, cfg: LabelerConfig | None = None, backbone=None, rows=ROWS
                 continue
             n += 1
             for row, out in zip(rows, outs):
-                counts[row.key] = counts[row.key] + confusion(out[k].mask, frame.gt_mask)
+                c = confusion(out[k].mask, frame.gt_mask)
+                counts[row.key] = counts[row.key] + c
+                per_frame[row.key].append([c.tp, c.fp, c.fn])
     bar.close()
     table = {r.key: dict(counts[r.key].scores(), tp=counts[r.key].tp, fp=counts[r.key].fp,
-                         fn=counts[r.key].fn, label=r.label, autolabel=r.autolabel_args)
+                         fn=counts[r.key].fn, label=r.label, autolabel=r.autolabel_args,
+                         frames=per_frame[r.key])
              for r in rows}
     return {"sequence": seq.name, "frames": n, "seconds": time.perf_counter() - t0, "rows": table}
 

@@ -48,13 +48,18 @@ def test_ablation_camera_rows_are_the_autolabel_output(seq, backbone):
                              ("C+H+G+CRF", True, None)):
         lab = Autolabeler(seq.config, components=comps or ("camera", "height", "gradient"),
                           crf=crf, backbone=backbone)
-        total = Confusion(0, 0, 0)
+        total, frames = Confusion(0, 0, 0), []
         for chunk in _chunks(seq):
             for f, out in zip(chunk, lab.label_batch(chunk)):
-                total = total + confusion(out.mask, f.gt_mask)
-        got[name] = total
-    for name, c in got.items():
+                c = confusion(out.mask, f.gt_mask)
+                total = total + c
+                frames.append([c.tp, c.fp, c.fn])
+        got[name] = total, frames
+    for name, (c, frames) in got.items():
         assert (abl[name]["tp"], abl[name]["fp"], abl[name]["fn"]) == (c.tp, c.fp, c.fn), name
+        # and frame by frame, in order (what bench.sensors reads its silent and worst frames from)
+        assert abl[name]["frames"] == frames and len(frames) == len(seq), name
+    assert len({tuple(f) for f in got["C"][1]}) > 1  # the frames differ: the order is checked
 
 
 def test_the_camera_taught_by_the_gradient_cue_adds_to_it_on_the_coarse_suburb(seq, backbone):
