@@ -114,6 +114,12 @@ CANDIDATES = {
                                      camera_side_negatives=2.0, camera_height_positives=0.0),
     "filter-m05+side3+height0": dict(OFF, camera_positive_filter="appearance", camera_filter_margin=-0.5,
                                      camera_side_negatives=3.0, camera_height_positives=0.0),
+    # the dense CRF's bilateral kernel wider in space or colour than the released
+    # implementation's (sxy 25, srgb 3; docs/camera-tuning.md "The CRF's bilateral kernel")
+    "crf-sxy40": dict(crf_bilateral_sxy=40.0),
+    "crf-sxy60": dict(crf_bilateral_sxy=60.0),
+    "crf-sxy80": dict(crf_bilateral_sxy=80.0),
+    "crf-srgb13": dict(crf_bilateral_srgb=13.0),
 }
 PAIRINGS = (("C+H", "H"), ("C+G", "G"), ("C+H+G", "H+G"), ("C+H+G+CRF", "H+G+CRF"))
 
