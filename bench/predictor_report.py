@@ -3,7 +3,7 @@ sequences, score autolabel and predictor on the *same* held-out frames of others
 
     python -m bench.predictor_report OUT [--train countryside:501,suburb:502]
         [--heldout countryside:601,suburb:602] [--frames 16] [--heldout-frames 8]
-        [--epochs 12[,30]] [--height 200 --width 612] [--run NAME] [training options...]
+        [--epochs 12[,30]] [--height 272 --width 816] [--run NAME] [training options...]
 
 1. Synthesizes every sequence that is not there yet (``roadtrace synth --family F --seed S``,
    the demo's ``synthesize_scenes``) under OUT/data; the defaults are the demo's seeds, so a
@@ -154,8 +154,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a("--arch", default=demo.EMBEDDED_ARCH, help=f"segmenter (default {demo.EMBEDDED_ARCH}, the demo's embedded arch)")
     a("--epochs", default="12", help="epochs (default 12, the demo's); N,M,...: train to N, score, "
                                      "continue the same run to M, score again")
-    a("--height", type=int, default=200, help="training height (default 200, the demo's)")
-    a("--width", type=int, default=612, help="training width (default 612, the demo's)")
+    a("--height", type=int, default=demo.EMBEDDED_SIZE[1],
+      help=f"training height (default {demo.EMBEDDED_SIZE[1]}, the demo's)")
+    a("--width", type=int, default=demo.EMBEDDED_SIZE[0],
+      help=f"training width (default {demo.EMBEDDED_SIZE[0]}, the demo's)")
     a("--batch-size", type=int, default=demo.TRAIN_SETTINGS["batch_size"])
     a("--precise-bn", type=int, default=demo.TRAIN_SETTINGS["precise_bn"])
     a("--lr", type=float, default=None, help="Adam learning rate (default TrainConfig's)")

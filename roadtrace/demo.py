@@ -39,6 +39,11 @@ TRAIN_SETTINGS = {"batch_size": 8, "precise_bn": 4}
 # weights its package ships (the MobileNetV3 archs have none here and train from random weights:
 # 89.5 against 95.3 on the predictor report's held-out frames, docs/camera-tuning.md).
 EMBEDDED_ARCH = "lraspp_efficientnet_lite0"
+# Its training and inference size (width, height): 816x272, two thirds of the camera's 1224x400.
+# At 612x200 the predictor report's held-out frames gave 94.1 against autolabels at 95.9 (parked
+# cars -3.7); at 816x272 95.5 (every family within 1.1), for 1.7x the training time
+# (docs/camera-tuning.md "The predictor's training size").
+EMBEDDED_SIZE = (816, 272)
 
 
 def backbone_weights_for(arch: str, choice: str) -> str | None:
@@ -83,8 +88,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the segmenter's initial backbone weights (default auto: the packaged ImageNet "
                         "weights when the arch has them, else random)")
     p.add_argument("--epochs", type=int, default=12)
-    p.add_argument("--height", type=int, default=200, help="training/inference height (default 200)")
-    p.add_argument("--width", type=int, default=612, help="training/inference width (default 612)")
+    p.add_argument("--height", type=int, default=EMBEDDED_SIZE[1],
+                   help=f"training/inference height (default {EMBEDDED_SIZE[1]})")
+    p.add_argument("--width", type=int, default=EMBEDDED_SIZE[0],
+                   help=f"training/inference width (default {EMBEDDED_SIZE[0]})")
     p.add_argument("--workers", type=int, default=1, help="autolabel worker processes")
     p.add_argument("--small", action="store_true", help="a tiny run (smaller images, fewer frames) for smoke tests")
 

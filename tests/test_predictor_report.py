@@ -135,6 +135,11 @@ def test_auto_backbone_weights_are_the_packaged_imagenet_file_only_where_one_shi
     pr.add_arguments(p)
     a = p.parse_args(["out"])
     assert (a.arch, a.backbone_weights) == (demo.EMBEDDED_ARCH, "auto")
+    # the report trains at the demo's size (one definition): 816x272, not the 612x200 before it
+    d = argparse.ArgumentParser()
+    demo.add_arguments(d)
+    da = d.parse_args([])
+    assert (a.width, a.height) == (da.width, da.height) == demo.EMBEDDED_SIZE == (816, 272)
 
 
 def test_a_params_file_labels_into_its_own_folder_and_names_the_run(tmp_path, monkeypatch):
