@@ -41,7 +41,7 @@ TRAIN_SETTINGS = {"batch_size": 8, "precise_bn": 4}
 EMBEDDED_ARCH = "lraspp_efficientnet_lite0"
 # Its training and inference size (width, height): 816x272, two thirds of the camera's 1224x400.
 # At 612x200 the predictor report's held-out frames gave 94.1 against autolabels at 95.9 (parked
-# cars -3.7); at 816x272 95.5 (every family within 1.1), for 1.7x the training time
+# cars -3.7); at 816x272 95.5 / 95.1 on two seeds (every family within 1.3), for 1.7x the training time
 # (docs/camera-tuning.md "The predictor's training size").
 EMBEDDED_SIZE = (816, 272)
 
