@@ -120,6 +120,10 @@ CANDIDATES = {
     "crf-sxy60": dict(crf_bilateral_sxy=60.0),
     "crf-sxy80": dict(crf_bilateral_sxy=80.0),
     "crf-srgb13": dict(crf_bilateral_srgb=13.0),
+    # the lidar label's weight in the fusion against the camera's 1 (docs/camera-tuning.md "The
+    # lidar's weight in the fusion")
+    "lidar-w0.75": dict(fusion_lidar_weight=0.75),
+    "lidar-w0.5": dict(fusion_lidar_weight=0.5),
 }
 PAIRINGS = (("C+H", "H"), ("C+G", "G"), ("C+H+G", "H+G"), ("C+H+G+CRF", "H+G+CRF"))
 

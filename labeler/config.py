@@ -174,6 +174,11 @@ class LabelerConfig:
     camera_trajectory_check_below: float = 1.0
     # --- 12. fusion --------------------------------------------------------------------------
     fusion_mode: str = "mean"  # "mean" (paper) | "confidence" (lidar weighs |2 l - 1|)
+    # "mean": the lidar label's weight against the camera's 1 where both are known; 1 is the
+    # paper's mean.  0.5 (the camera twice the lidar) was measured on the four protocol seeds:
+    # the tuning seeds +1.5 / +0.6, the report seeds +0.4 / -0.2, parked -0.7 / -1.5
+    # (docs/camera-tuning.md "The lidar's weight in the fusion"): not a default.
+    fusion_lidar_weight: float = 1.0
     # --- 13. dense CRF -----------------------------------------------------------------------
     crf: bool = True
     crf_iterations: int = 10
@@ -226,7 +231,7 @@ _POSITIVE = {
     "gradient_label_std", "camera_label_std", "crf_gaussian_sxy", "camera_min_patches",
     "camera_reference_fraction", "crf_bilateral_sxy", "crf_bilateral_srgb", "features_batch_size",
     "accumulate_max_distance", "accumulate_max_gap", "segment_min_width", "segment_max_width",
-    "segment_height_tolerance",
+    "segment_height_tolerance", "fusion_lidar_weight",
 }
 _UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold",
                   "camera_reference_fraction", "camera_trajectory_check_below"}
@@ -304,6 +309,9 @@ def _validate(cfg: LabelerConfig) -> None:
             f"got {cfg.segment_max_width}")
     if not 0 < cfg.crf_scale <= 1:
         raise ConfigError(f"crf_scale: must be in (0, 1], got {cfg.crf_scale}")
+    if cfg.fusion_lidar_weight != 1.0 and cfg.fusion_mode != "mean":
+        raise ConfigError(f"fusion_lidar_weight: weighs the lidar in fusion_mode 'mean' only; with "
+                          f"fusion_mode {cfg.fusion_mode!r} it must stay 1, got {cfg.fusion_lidar_weight}")
     if cfg.lidar_fov > 360:
         raise ConfigError(f"lidar_fov: must be <= 360 degrees, got {cfg.lidar_fov}")
     if cfg.crop_end is not None and cfg.crop_end <= cfg.crop_start:

@@ -63,26 +63,47 @@ def confidence_fusion(l_lidar: np.ndarray, l_cam: np.ndarray,
     ``camera_weight``; either one alone where only it is known; ``unknown`` where neither."""
     if not camera_weight > 0:
         raise FusionError(f"camera_weight: must be > 0, got {camera_weight}")
+
+    def both(l0, c0):
+        wl = np.abs(2.0 * l0 - 1.0)
+        return (wl * l0 + np.float32(camera_weight) * c0) / (wl + np.float32(camera_weight))
+    return _pairwise(l_lidar, l_cam, both, unknown)
+
+
+def _pairwise(l_lidar, l_cam, both, unknown: float) -> np.ndarray:
+    """``both(l_lidar, l_cam)`` where both are known (NaN read as 0.5 before masking), either
+    one alone where only it is known, ``unknown`` where neither: the frame of a two-label rule."""
     ll = np.asarray(l_lidar, np.float32)
     lc = np.asarray(l_cam, np.float32)
     if ll.ndim != 2 or ll.shape != lc.shape:
         raise FusionError(f"labels: expected two (H, W) labels of one shape, got {ll.shape} and {lc.shape}")
     kl, kc = np.isfinite(ll), np.isfinite(lc)
     l0, c0 = np.where(kl, ll, 0.5), np.where(kc, lc, 0.5)
-    wl = np.abs(2.0 * l0 - 1.0)
-    both = (wl * l0 + np.float32(camera_weight) * c0) / (wl + np.float32(camera_weight))
-    out = np.where(kl & kc, both, np.where(kl, l0, np.where(kc, c0, np.float32(unknown))))
+    out = np.where(kl & kc, both(l0, c0), np.where(kl, l0, np.where(kc, c0, np.float32(unknown))))
     return out.astype(np.float32)
 
 
+def weighted_fusion(l_lidar: np.ndarray, l_cam: np.ndarray, lidar_weight: float,
+                    unknown: float = 0.0) -> np.ndarray:
+    """Where both are known: (w l_lidar + l_cam) / (w + 1), w = ``lidar_weight`` (1: the
+    paper's mean); either one alone where only it is known; ``unknown`` where neither."""
+    if not (np.isfinite(lidar_weight) and lidar_weight > 0):
+        raise FusionError(f"fusion_lidar_weight: must be > 0, got {lidar_weight}")
+    w = np.float32(lidar_weight)
+    return _pairwise(l_lidar, l_cam, lambda l0, c0: (w * l0 + c0) / (w + 1), unknown)
+
+
 def fuse_lidar_camera(l_lidar: np.ndarray | None, l_cam: np.ndarray | None,
-                      unknown: float = 0.0, mode: str = "mean") -> np.ndarray:
+                      unknown: float = 0.0, mode: str = "mean", lidar_weight: float = 1.0) -> np.ndarray:
     """Step 12 by ``mode``: ``"mean"`` (the paper: mean where both are known, either one
-    alone where only it is) or ``"confidence"`` (``confidence_fusion``).  A ``None`` label
-    (a component that is off or produced nothing) leaves the other alone."""
+    alone where only it is; with ``lidar_weight`` != 1 a weighted mean, ``weighted_fusion``)
+    or ``"confidence"`` (``confidence_fusion``).  A ``None`` label (a component that is off
+    or produced nothing) leaves the other alone."""
     if mode not in FUSION_MODES:
         raise FusionError(f"fusion_mode: must be one of {FUSION_MODES}, got {mode!r}")
-    if mode == "mean" or l_lidar is None or l_cam is None:
+    if l_lidar is None or l_cam is None or (mode == "mean" and lidar_weight == 1.0):
         return fuse_labels([l_lidar, l_cam], unknown=unknown)
+    if mode == "mean":
+        return weighted_fusion(l_lidar, l_cam, lidar_weight, unknown=unknown)
     return confidence_fusion(l_lidar, l_cam, unknown=unknown)
 

@@ -303,7 +303,8 @@ class Autolabeler:
             l_cam, source = cl.label, cl.source
             t["camera"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        soft = fuse_lidar_camera(l_lidar, l_cam, unknown=0.0, mode=cfg.fusion_mode)
+        soft = fuse_lidar_camera(l_lidar, l_cam, unknown=0.0, mode=cfg.fusion_mode,
+                                 lidar_weight=cfg.fusion_lidar_weight)
         t["fusion"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         mask = binary_label(frame.image, soft, cfg, crf=self.crf)

@@ -65,9 +65,10 @@ def test_candidates_keep_their_figures_when_the_defaults_move():
     assert base.replace(**CANDIDATES["filter-m05+side3"]) == base.replace(camera_gradient_negative_margin=None)
     assert base.camera_gradient_negative_margin == -1.0
     assert base.replace(**CANDIDATES["gmargin-1"]) == base
-    # the CRF candidates are the defaults with one bilateral-kernel field moved
+    # the CRF and fusion-weight candidates are the defaults with one field moved
     for name, field in (("crf-sxy40", "crf_bilateral_sxy"), ("crf-sxy60", "crf_bilateral_sxy"),
-                        ("crf-sxy80", "crf_bilateral_sxy"), ("crf-srgb13", "crf_bilateral_srgb")):
+                        ("crf-sxy80", "crf_bilateral_sxy"), ("crf-srgb13", "crf_bilateral_srgb"),
+                        ("lidar-w0.75", "fusion_lidar_weight"), ("lidar-w0.5", "fusion_lidar_weight")):
         cfg = asdict(base.replace(**CANDIDATES[name]))
         assert {k for k, v in asdict(base).items() if cfg[k] != v} == {field}, name
     below = base.replace(**CANDIDATES["check-below0.5"])

@@ -70,6 +70,31 @@ def test_confidence_fusion_by_hand():
         confidence_fusion(lidar, cam, camera_weight=0.0)
 
 
+def test_weighted_fusion_by_hand_and_its_config():
+    """fusion_lidar_weight w: (w l_lidar + l_cam) / (w + 1) where both are known; 1 is the
+    paper's mean to the bit; 0.5 lets a camera that disagrees with a sure lidar win."""
+    from roadtrace.labeler.config import ConfigError, LabelerConfig
+    from roadtrace.labeler.fusion import weighted_fusion
+
+    lidar = np.array([[0.9, NAN, 0.2], [NAN, 1.0, 0.6]], np.float32)
+    cam = np.array([[0.2, 0.7, 0.2], [NAN, 0.1, 0.0]], np.float32)
+    f = weighted_fusion(lidar, cam, 0.5)
+    np.testing.assert_allclose(f, [[(0.45 + 0.2) / 1.5, 0.7, 0.2], [0.0, 0.6 / 1.5, 0.3 / 1.5]], rtol=1e-6)
+    # the flat shoulder's pixel: lidar 0.9, camera 0.2 -> road in the mean, not at w = 0.5
+    assert fuse_lidar_camera(lidar, cam)[0, 0] > 0.5 > fuse_lidar_camera(lidar, cam, lidar_weight=0.5)[0, 0]
+    np.testing.assert_array_equal(weighted_fusion(lidar, cam, 1.0), fuse_lidar_camera(lidar, cam))
+    np.testing.assert_array_equal(fuse_lidar_camera(lidar, None, lidar_weight=0.5),
+                                  fuse_lidar_camera(lidar, None))
+    assert np.isnan(weighted_fusion(lidar, cam, 2.0, unknown=np.nan)[1, 0])
+    with pytest.raises(FusionError, match="fusion_lidar_weight: must be > 0"):
+        weighted_fusion(lidar, cam, 0.0)
+    assert LabelerConfig().fusion_lidar_weight == 1.0
+    with pytest.raises(ConfigError, match="fusion_lidar_weight: must be > 0"):
+        LabelerConfig(fusion_lidar_weight=-1.0)
+    with pytest.raises(ConfigError, match="fusion_lidar_weight: weighs the lidar in fusion_mode 'mean' only"):
+        LabelerConfig(fusion_mode="confidence", fusion_lidar_weight=0.5)
+
+
 # --------------------------------------------------------------------------- CRF
 def _iou(a, b):
     c = confusion(a, b)

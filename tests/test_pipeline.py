@@ -45,6 +45,21 @@ def test_components_and_no_crf(seq):
         Autolabeler(seq.config, components=("camera", "sonar"))
 
 
+def test_the_lidar_weight_reaches_the_fused_label(seq):
+    """fusion_lidar_weight (default 1, the paper's mean) is what the pipeline fuses with: the
+    same lidar and camera labels, the soft label their weighted mean where both are known."""
+    from roadtrace.labeler.fusion import weighted_fusion
+
+    f = seq[0]
+    base = Autolabeler(seq.config).label(f)
+    half = Autolabeler(seq.config.replace(fusion_lidar_weight=0.5)).label(f)
+    np.testing.assert_array_equal(half.lidar, base.lidar)
+    np.testing.assert_array_equal(half.camera, base.camera)
+    np.testing.assert_allclose(half.soft, weighted_fusion(base.lidar, base.camera, 0.5), atol=1e-6)
+    both = np.isfinite(base.lidar)
+    assert np.abs(half.soft - base.soft)[both].max() > 0.05  # the weight moved the label
+
+
 def test_frame_without_trajectory_uses_the_remembered_prototype(seq):
     lab = Autolabeler(seq.config)
     lab.label(seq[0])
