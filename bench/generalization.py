@@ -144,14 +144,18 @@ def sequence_dir(data: Path, family: str, seed: int, frames: int, width: int, he
     return data / f"{family}-s{seed}-{width}x{height}-f{frames}"
 
 
-def synthesize(d: Path, family: str, seed: int, frames: int, width: int, height: int) -> Path:
+def synthesize(d: Path, family: str, seed: int, frames: int, width: int, height: int,
+               lidar=None, camera=None) -> Path:
+    """Write (once) ``family``/``seed`` into ``d``; ``lidar``/``camera`` (LidarModel,
+    CameraModel; default the synthesizer's: VLP-32C, the 1224x400 camera scaled to the size)."""
     if (d / "sequence.json").exists():
         return d
     from roadtrace.datasets.synthetic import Synthesizer
     from roadtrace.datasets.synthetic.world import family_config
 
     tmp = d.with_name(d.name + ".part")
-    syn = Synthesizer(frames=frames, seed=seed, width=width, height=height, config=family_config(family))
+    syn = Synthesizer(frames=frames, seed=seed, width=width, height=height, config=family_config(family),
+                      lidar=lidar, camera=camera)
     syn.write(tmp, name=f"{family}-{seed}")
     tmp.rename(d)
     return d

@@ -26,6 +26,7 @@ import sys
 import time
 from pathlib import Path
 
+from bench import generalization
 from bench.generalization import PAIRINGS, add, iou
 
 # sensor_models arguments per setup; the first is the baseline (the protocol's sensors)
@@ -56,20 +57,11 @@ def setup_arguments(name: str) -> dict:
 
 def synthesize(d: Path, family: str, seed: int, frames: int, setup: str) -> Path:
     """Write (once) the sequence of ``family``/``seed`` seen by ``setup``'s sensors into ``d``."""
-    if (d / "sequence.json").exists():
-        return d
-    from roadtrace.datasets.synthetic import Synthesizer
     from roadtrace.datasets.synthetic.scene import sensor_models
-    from roadtrace.datasets.synthetic.world import family_config
 
     kw = setup_arguments(setup)
     lidar, camera = sensor_models(**kw)
-    cfg = family_config(family)
-    tmp = d.with_name(d.name + ".part")
-    Synthesizer(cfg.scene, frames=frames, seed=seed, config=cfg, lidar=lidar, camera=camera).write(
-        tmp, name=f"{family}-{seed}")
-    tmp.rename(d)
-    return d
+    return generalization.synthesize(d, family, seed, frames, kw["width"], kw["height"], lidar, camera)
 
 
 def summarize(per_family: dict, frames: dict) -> dict:

@@ -7,6 +7,7 @@ in the native layout.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,7 +16,7 @@ import numpy as np
 from roadtrace.labeler.frame import Calibration, Frame, OriginPoints, PoseStream, Scan
 from . import props
 from .camera import BASE_W, CameraModel, CameraView, Look, render
-from .lidar import LidarModel, LidarReturns, simulate_scan
+from .lidar import LIDARS, MOUNT_HEIGHTS, LidarModel, LidarReturns, simulate_scan
 from .poses import GNSS2LIDAR, LIDAR_HEIGHT, Drive, drive
 from .world import SDGrid, SceneConfig, World
 
@@ -31,10 +32,6 @@ def sensor_models(lidar: str = "vlp32c", lidar_height: float | None = None, fov:
     ``lidar_height``), a camera of horizontal field of view ``fov`` degrees (30-120; None: f =
     640 px at 1224 wide, 87 degrees) at ``camera_z`` m relative to the lidar.  A bad value
     raises ValueError naming the argument."""
-    import math
-
-    from .lidar import LIDARS, MOUNT_HEIGHTS
-
     if lidar not in LIDARS:
         raise ValueError(f"lidar: unknown beam layout {lidar!r} (known: {', '.join(LIDARS)})")
     if fov is not None and not 30.0 <= fov <= 120.0:
