@@ -124,6 +124,9 @@ CANDIDATES = {
     # lidar's weight in the fusion")
     "lidar-w0.75": dict(fusion_lidar_weight=0.75),
     "lidar-w0.5": dict(fusion_lidar_weight=0.5),
+    # the camera weighs 2 |2 l_cam - 1| + 0.1 against the lidar's 1 (docs/camera-tuning.md
+    # "Where the camera is sure")
+    "camera-confidence": dict(fusion_mode="camera-confidence"),
 }
 PAIRINGS = (("C+H", "H"), ("C+G", "G"), ("C+H+G", "H+G"), ("C+H+G+CRF", "H+G+CRF"))
 

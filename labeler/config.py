@@ -174,6 +174,8 @@ class LabelerConfig:
     camera_trajectory_check_below: float = 1.0
     # --- 12. fusion --------------------------------------------------------------------------
     fusion_mode: str = "mean"  # "mean" (paper) | "confidence" (lidar weighs |2 l - 1|)
+    # | "camera-confidence" (the camera weighs 2 |2 l_cam - 1| + 0.1 against the lidar's
+    # fusion_lidar_weight; docs/camera-tuning.md "Where the camera is sure")
     # "mean": the lidar label's weight against the camera's 1 where both are known; 1 is the
     # paper's mean.  0.5 (the camera twice the lidar) was measured on the four protocol seeds:
     # the tuning seeds +1.5 / +0.6, the report seeds +0.4 / -0.2, parked -0.7 / -1.5
@@ -253,7 +255,7 @@ PROTOTYPE_SCORINGS = ("prototype", "kmeans", "knn")  # camera.prototype
 CAMERA_SCORINGS = ("discriminant",) + PROTOTYPE_SCORINGS  # camera.label
 NEGATIVE_SOURCES = ("lidar+top", "lidar", "top")  # camera.discriminant
 FEATURE_NORMALIZATIONS = ("tf", "imagenet")  # camera.efficientnet
-FUSION_MODES = ("mean", "confidence")  # fusion
+FUSION_MODES = ("mean", "confidence", "camera-confidence")  # fusion
 ACCUMULATE_FUSIONS = ("unknown", "confidence")  # accumulate
 CAMERA_REFERENCE_RULES = ("relative", "paper")  # camera.label: the 200-patch rule
 CAMERA_POSITIVE_FILTERS = ("none", "appearance", "both")  # camera.discriminant
@@ -310,8 +312,9 @@ def _validate(cfg: LabelerConfig) -> None:
             f"got {cfg.segment_max_width}")
     if not 0 < cfg.crf_scale <= 1:
         raise ConfigError(f"crf_scale: must be in (0, 1], got {cfg.crf_scale}")
-    if cfg.fusion_lidar_weight != 1.0 and cfg.fusion_mode != "mean":
-        raise ConfigError(f"fusion_lidar_weight: weighs the lidar in fusion_mode 'mean' only; with "
+    if cfg.fusion_lidar_weight != 1.0 and cfg.fusion_mode == "confidence":
+        raise ConfigError(f"fusion_lidar_weight: weighs the lidar in fusion_mode 'mean' or "
+                          f"'camera-confidence' only; with "
                           f"fusion_mode {cfg.fusion_mode!r} it must stay 1, got {cfg.fusion_lidar_weight}")
     if cfg.lidar_fov > 360:
         raise ConfigError(f"lidar_fov: must be <= 360 degrees, got {cfg.lidar_fov}")

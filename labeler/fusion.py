@@ -11,7 +11,12 @@ background, which is what thresholding and the CRF need; pass ``np.nan`` to keep
 weighs |2 l_lidar - 1| (0 at 0.5, 1 at 0 or 1) and the camera a constant
 ``CONFIDENCE_CAMERA_WEIGHT`` (0.5), so a sure lidar label dominates and an unsure one defers
 to the camera.  On the tuning seeds the two gave the same C+H+G+CRF IoU within 0.3 points
-(docs/camera-tuning.md), so the paper's mean stays the default.
+(docs/camera-tuning.md), so the paper's mean stays the default.  ``"camera-confidence"`` is
+the mirror: the camera weighs ``CAMERA_CONFIDENCE_SCALE`` |2 l_cam - 1| +
+``CAMERA_CONFIDENCE_FLOOR`` (0.1 where it is unsure, 2.1 where it is sure) against the
+lidar's ``fusion_lidar_weight`` (1): a camera sure that a patch is not road outvotes a lidar
+that calls a level shoulder road, and an unsure camera defers to the lidar
+(docs/camera-tuning.md "Where the camera is sure").
 
 How the components combine (the pipeline's job; this module gives the pieces):
 * H, G, H+G are lidar-only: their per-point labels (H+G: mean(l_h, l_g) per point, step 9)
@@ -27,6 +32,9 @@ import numpy as np
 
 from .config import FUSION_MODES
 CONFIDENCE_CAMERA_WEIGHT = 0.5
+# "camera-confidence": the camera's weight a |2 l_cam - 1| + b against the lidar's w
+CAMERA_CONFIDENCE_SCALE = 2.0
+CAMERA_CONFIDENCE_FLOOR = 0.1
 
 
 class FusionError(ValueError):
@@ -93,17 +101,35 @@ def weighted_fusion(l_lidar: np.ndarray, l_cam: np.ndarray, lidar_weight: float,
     return _pairwise(l_lidar, l_cam, lambda l0, c0: (w * l0 + c0) / (w + 1), unknown)
 
 
+def camera_confidence_fusion(l_lidar: np.ndarray, l_cam: np.ndarray, lidar_weight: float = 1.0,
+                             unknown: float = 0.0) -> np.ndarray:
+    """Where both are known: (w l_lidar + c l_cam) / (w + c), c = ``CAMERA_CONFIDENCE_SCALE``
+    |2 l_cam - 1| + ``CAMERA_CONFIDENCE_FLOOR``, w = ``lidar_weight``; either one alone where
+    only it is known; ``unknown`` where neither."""
+    if not (np.isfinite(lidar_weight) and lidar_weight > 0):
+        raise FusionError(f"fusion_lidar_weight: must be > 0, got {lidar_weight}")
+    w = np.float32(lidar_weight)
+
+    def both(l0, c0):
+        wc = np.float32(CAMERA_CONFIDENCE_SCALE) * np.abs(2.0 * c0 - 1.0) + np.float32(CAMERA_CONFIDENCE_FLOOR)
+        return (w * l0 + wc * c0) / (w + wc)
+    return _pairwise(l_lidar, l_cam, both, unknown)
+
+
 def fuse_lidar_camera(l_lidar: np.ndarray | None, l_cam: np.ndarray | None,
                       unknown: float = 0.0, mode: str = "mean", lidar_weight: float = 1.0) -> np.ndarray:
     """Step 12 by ``mode``: ``"mean"`` (the paper: mean where both are known, either one
     alone where only it is; with ``lidar_weight`` != 1 a weighted mean, ``weighted_fusion``)
-    or ``"confidence"`` (``confidence_fusion``).  A ``None`` label (a component that is off
-    or produced nothing) leaves the other alone."""
+    or ``"confidence"`` (``confidence_fusion``) or ``"camera-confidence"``
+    (``camera_confidence_fusion``, with ``lidar_weight``).  A ``None`` label (a component
+    that is off or produced nothing) leaves the other alone."""
     if mode not in FUSION_MODES:
         raise FusionError(f"fusion_mode: must be one of {FUSION_MODES}, got {mode!r}")
     if l_lidar is None or l_cam is None or (mode == "mean" and lidar_weight == 1.0):
         return fuse_labels([l_lidar, l_cam], unknown=unknown)
     if mode == "mean":
         return weighted_fusion(l_lidar, l_cam, lidar_weight, unknown=unknown)
+    if mode == "camera-confidence":
+        return camera_confidence_fusion(l_lidar, l_cam, lidar_weight, unknown=unknown)
     return confidence_fusion(l_lidar, l_cam, unknown=unknown)
 

@@ -91,8 +91,40 @@ def test_weighted_fusion_by_hand_and_its_config():
     assert LabelerConfig().fusion_lidar_weight == 1.0
     with pytest.raises(ConfigError, match="fusion_lidar_weight: must be > 0"):
         LabelerConfig(fusion_lidar_weight=-1.0)
-    with pytest.raises(ConfigError, match="fusion_lidar_weight: weighs the lidar in fusion_mode 'mean' only"):
+    with pytest.raises(ConfigError, match="fusion_lidar_weight: weighs the lidar in fusion_mode 'mean' or 'camera-confidence' only"):
         LabelerConfig(fusion_mode="confidence", fusion_lidar_weight=0.5)
+
+
+def test_camera_confidence_fusion_by_hand_and_its_config():
+    """fusion_mode "camera-confidence": the camera weighs 2 |2 l_cam - 1| + 0.1 against the
+    lidar's fusion_lidar_weight; a sure camera outvotes a sure lidar, an unsure one defers."""
+    from roadtrace.labeler.config import ConfigError, LabelerConfig
+    from roadtrace.labeler.fusion import camera_confidence_fusion
+
+    lidar = np.array([[0.95, 0.7, 0.2, NAN], [0.8, 1.0, NAN, 0.6]], np.float32)
+    cam = np.array([[0.05, 0.5, 0.9, 0.3], [0.3, NAN, NAN, 0.6]], np.float32)
+    f = camera_confidence_fusion(lidar, cam)
+    # camera weights: 1.9, 0.1, 1.7, -, 0.9, -, -, 0.5; the lidar weighs 1
+    want = [[(0.95 + 1.9 * 0.05) / 2.9, (0.7 + 0.05) / 1.1, (0.2 + 1.7 * 0.9) / 2.7, 0.3],
+            [(0.8 + 0.9 * 0.3) / 1.9, 1.0, 0.0, 0.6]]
+    np.testing.assert_allclose(f, want, rtol=1e-6)
+    # the level shoulder: a sure lidar (0.95) and a sure camera (0.05) -> not road, where the
+    # paper's mean keeps it on the fence (0.5) and the CRF decides; an unsure camera -> the lidar
+    assert f[0, 0] < 0.4 and fuse_lidar_camera(lidar, cam)[0, 0] == pytest.approx(0.5)
+    assert f[0, 1] > 0.65
+    np.testing.assert_allclose(fuse_lidar_camera(lidar, cam, mode="camera-confidence"), f)
+    # the lidar's weight scales its side: 2 -> (2 l + c l_cam) / (2 + c)
+    np.testing.assert_allclose(camera_confidence_fusion(lidar, cam, 2.0)[0, 0], (1.9 + 1.9 * 0.05) / 3.9, rtol=1e-6)
+    np.testing.assert_allclose(fuse_lidar_camera(lidar, cam, mode="camera-confidence", lidar_weight=2.0),
+                               camera_confidence_fusion(lidar, cam, 2.0))
+    assert np.isnan(camera_confidence_fusion(lidar, cam, unknown=np.nan)[1, 2])
+    np.testing.assert_array_equal(fuse_lidar_camera(None, cam, mode="camera-confidence"),
+                                  fuse_lidar_camera(None, cam))
+    with pytest.raises(FusionError, match="fusion_lidar_weight: must be > 0"):
+        camera_confidence_fusion(lidar, cam, np.nan)
+    LabelerConfig(fusion_mode="camera-confidence", fusion_lidar_weight=0.5)  # a weight is allowed
+    with pytest.raises(ConfigError, match="fusion_mode"):
+        LabelerConfig(fusion_mode="camera_confidence")
 
 
 # --------------------------------------------------------------------------- CRF

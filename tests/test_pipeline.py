@@ -60,6 +60,21 @@ def test_the_lidar_weight_reaches_the_fused_label(seq):
     assert np.abs(half.soft - base.soft)[both].max() > 0.05  # the weight moved the label
 
 
+def test_the_camera_confidence_fusion_reaches_the_fused_label(seq):
+    """fusion_mode "camera-confidence" is what the pipeline fuses with (the same lidar and
+    camera labels), and it differs from the paper's mean where both are known."""
+    from roadtrace.labeler.fusion import camera_confidence_fusion
+
+    f = seq[0]
+    base = Autolabeler(seq.config.replace(fusion_mode="mean")).label(f)
+    cc = Autolabeler(seq.config.replace(fusion_mode="camera-confidence")).label(f)
+    np.testing.assert_array_equal(cc.lidar, base.lidar)
+    np.testing.assert_array_equal(cc.camera, base.camera)
+    np.testing.assert_allclose(cc.soft, camera_confidence_fusion(base.lidar, base.camera), atol=1e-6)
+    both = np.isfinite(base.lidar)
+    assert np.abs(cc.soft - base.soft)[both].max() > 0.05
+
+
 def test_frame_without_trajectory_uses_the_remembered_prototype(seq):
     lab = Autolabeler(seq.config)
     lab.label(seq[0])
