@@ -1,0 +1,244 @@
+"""Re-fuse cached cues under many fusion and CRF settings (issue 12).
+
+    python -m bench.fusion_sweep OUT SEQ_DIR [SEQ_DIR ...] [--variants default,camera-confidence,...]
+        [--group REGEX ...] [--threads 2]
+
+The fusion (step 12) and the CRF (step 13) come after every cue: the lidar and camera pixel
+labels do not depend on them.  So a sweep over their settings need not relabel:
+
+1. Every frame of every sequence is labelled once with the sequence's configuration (the
+   defaults, ``Autolabeler(seq.config)``), and its lidar and camera pixel labels are cached in
+   ``OUT/cache/SEQ.npz`` (written to a ``.part`` file, then renamed; a later run reuses it).
+2. For each variant (``VARIANTS``: LabelerConfig overrides of fusion and CRF fields only) the
+   cached labels are fused (``labeler.fusion.fuse_lidar_camera``) and refined
+   (``labeler.crf.binary_label``) exactly as ``Autolabeler`` does, and TP/FP/FN against the
+   frame's ground truth are counted (``core.metrics.confusion``).
+3. It prints C+H+G+CRF IoU (x 100, TP/FP/FN summed) per sequence and per ``--group`` (a regular
+   expression on the sequence's folder name; default: all), and per group how many sequences
+   lie below 89; ``OUT/fusion_sweep.json`` holds the per-frame counts.  ``--calibration`` also
+   prints, per group, P(ground-truth road | l_lidar, l_cam) in 5 x 5 bins over the pixels
+   where both cues are known: how far each cue can be trusted at each value.
+
+A variant equal to a ``bench.generalization`` candidate prints that candidate's C+H+G+CRF
+counts (``tests/test_bench_fusion_sweep.py`` checks it against a full labelling).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+# LabelerConfig overrides; each may move only SWEEPABLE fields.
+VARIANTS = {
+    "default": {},
+    "mean": dict(fusion_mode="mean", fusion_lidar_weight=1.0),
+    # the paper's mean with the lidar weighing w against the camera's 1
+    **{f"lidar-w{w:g}": dict(fusion_mode="mean", fusion_lidar_weight=w)
+       for w in (0.25, 0.35, 0.5, 0.7, 0.75, 1.4, 2.0)},
+    "confidence": dict(fusion_mode="confidence", fusion_lidar_weight=1.0),
+    "camera-confidence": dict(fusion_mode="camera-confidence", fusion_lidar_weight=1.0),
+    # the camera's sureness against a lidar weighing w (1: the built rule)
+    **{f"camera-confidence-w{w:g}": dict(fusion_mode="camera-confidence", fusion_lidar_weight=w)
+       for w in (0.5, 0.7, 1.4, 2.0)},
+    # the dense CRF's bilateral kernel (as the generalization candidates of these names)
+    "crf-sxy40": dict(crf_bilateral_sxy=40.0),
+    "crf-sxy60": dict(crf_bilateral_sxy=60.0),
+    "crf-srgb13": dict(crf_bilateral_srgb=13.0),
+    # thresholded at 0.5 instead (the ablation's C+H+G row)
+    "no-crf": dict(crf=False),
+    "camera-confidence-no-crf": dict(fusion_mode="camera-confidence", crf=False),
+}
+SWEEPABLE_PREFIXES = ("fusion_", "crf")
+BELOW = 0.89
+
+
+class SweepError(ValueError):
+    """A bad variant or sequence; the message names it."""
+
+
+def sweepable(name: str) -> bool:
+    return name.startswith(SWEEPABLE_PREFIXES)
+
+
+def variant_config(base, name: str):
+    """``base`` with the variant's overrides; a variant that would move a cue is refused."""
+    if name not in VARIANTS:
+        raise SweepError(f"variants: unknown {name!r}; known: {', '.join(VARIANTS)}")
+    over = VARIANTS[name]
+    moved = sorted(k for k in over if not sweepable(k))
+    if moved:
+        raise SweepError(f"variants: {name!r} moves {', '.join(moved)}, which changes the cached cues")
+    return base.replace(**over)
+
+
+def cache_sequence(seq_dir: Path, cache_dir: Path) -> Path:
+    """Label every frame of ``seq_dir`` once and store its lidar and camera pixel labels."""
+    from roadtrace.labeler.layouts import open_sequence
+    from roadtrace.labeler.pipeline import Autolabeler
+
+    out = cache_dir / f"{seq_dir.name}.npz"
+    if out.exists():
+        return out
+    seq = open_sequence(str(seq_dir))
+    al = Autolabeler(seq.config)
+    lidar, camera = [], []
+    for i in range(len(seq)):
+        f = seq[i]
+        if f.gt_mask is None:
+            raise SweepError(f"{seq_dir}: frame {f.name} has no ground truth")
+        lab = al.label(f)
+        shape = (f.height, f.width)
+        lidar.append(np.full(shape, np.nan, np.float32) if lab.lidar is None else lab.lidar)
+        camera.append(np.full(shape, np.nan, np.float32) if lab.camera is None else lab.camera)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".part")
+    with open(tmp, "wb") as fh:
+        np.savez_compressed(fh, lidar=np.stack(lidar), camera=np.stack(camera))
+    tmp.rename(out)
+    return out
+
+
+def sweep_sequence(seq_dir: Path, cached: Path, names: list[str]) -> dict[str, list[list[int]]]:
+    """Per variant, the per-frame [tp, fp, fn] of the fused and refined cached labels."""
+    from roadtrace.core.metrics import confusion
+    from roadtrace.labeler.crf import binary_label
+    from roadtrace.labeler.fusion import fuse_lidar_camera
+    from roadtrace.labeler.layouts import open_sequence
+
+    seq = open_sequence(str(seq_dir))
+    cfgs = {n: variant_config(seq.config, n) for n in names}
+    z = np.load(cached)
+    if len(z["lidar"]) != len(seq):
+        raise SweepError(f"{cached}: {len(z['lidar'])} cached frames, the sequence has {len(seq)}")
+    out = {n: [] for n in names}
+    for i in range(len(seq)):
+        f = seq[i]
+        ll, lc = z["lidar"][i], z["camera"][i]
+        for n, cfg in cfgs.items():
+            soft = fuse_lidar_camera(ll, lc, unknown=0.0, mode=cfg.fusion_mode,
+                                     lidar_weight=cfg.fusion_lidar_weight)
+            c = confusion(binary_label(f.image, soft, cfg), f.gt_mask)
+            out[n].append([c.tp, c.fp, c.fn])
+    return out
+
+
+def calibration_counts(seq_dir: Path, cached: Path, bins: int = 5) -> np.ndarray:
+    """(2, bins, bins): ground-truth road pixels and all pixels per (l_lidar bin, l_cam bin),
+    over the pixels where both cached labels are known."""
+    from roadtrace.labeler.layouts import open_sequence
+
+    seq = open_sequence(str(seq_dir))
+    z = np.load(cached)
+    out = np.zeros((2, bins, bins), np.int64)
+    for i in range(len(seq)):
+        ll, lc, gt = z["lidar"][i], z["camera"][i], seq[i].gt_mask
+        k = np.isfinite(ll) & np.isfinite(lc)
+        a = np.clip((ll[k] * bins).astype(np.int64), 0, bins - 1)
+        b = np.clip((lc[k] * bins).astype(np.int64), 0, bins - 1)
+        np.add.at(out[0], (a, b), gt[k].astype(np.int64))
+        np.add.at(out[1], (a, b), 1)
+    return out
+
+
+def calibration_table(title: str, c: np.ndarray) -> str:
+    """P(road | l_lidar bin, l_cam bin) as rows (lidar) by columns (camera), '-' where empty."""
+    bins = c.shape[1]
+    edges = [f"{j / bins:.1f}-{(j + 1) / bins:.1f}" for j in range(bins)]
+    lines = [f"{title}: P(ground-truth road | l_lidar row, l_cam column), pixels where both are known",
+             "lidar \\ camera".ljust(16) + "".join(f"{e:>9}" for e in edges)]
+    for j in range(bins):
+        cells = [f"{c[0, j, k] / c[1, j, k]:9.2f}" if c[1, j, k] else f"{'-':>9}" for k in range(bins)]
+        lines.append(f"{edges[j]:<16}" + "".join(cells))
+    return "\n".join(lines)
+
+
+def iou(frames) -> float:
+    tp, fp, fn = np.sum(np.asarray(frames, np.int64).reshape(-1, 3), axis=0)
+    return float(tp / (tp + fp + fn)) if tp + fp + fn else float("nan")
+
+
+def summarize(counts: dict, names: list[str], groups: list[str]) -> str:
+    """Per group (regex on the sequence name): IoU x 100 of the summed counts / sequences below 89."""
+    seqs = list(counts)
+    lines = [f"{'group':<28}{'n':>4}" + "".join(f"{n:>{max(13, len(n) + 1)}}" for n in names)]
+    for g in groups:
+        pat = re.compile(g)
+        member = [s for s in seqs if pat.search(s)]
+        if not member:
+            raise SweepError(f"--group: {g!r} matches no sequence")
+        cells = []
+        for n in names:
+            frames = [fr for s in member for fr in counts[s][n]]
+            below = sum(iou(counts[s][n]) < BELOW for s in member)
+            cells.append(f"{100 * iou(frames):.2f}/{below}".rjust(max(13, len(n) + 1)))
+        lines.append(f"{g:<28}{len(member):>4}" + "".join(cells))
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.fusion_sweep", description=__doc__.split("\n")[0])
+    p.add_argument("out", type=Path)
+    p.add_argument("sequences", type=Path, nargs="+", help="native sequence folders with ground truth")
+    p.add_argument("--variants", default="default,camera-confidence")
+    p.add_argument("--group", action="append", default=None, help="regex on sequence names (repeatable)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--calibration", action="store_true",
+                   help="also print P(road | l_lidar, l_cam) per group (5 bins each)")
+    p.add_argument("--quiet", action="store_true")
+    a = p.parse_args(argv)
+    names = [n for n in a.variants.split(",") if n]
+    from roadtrace.labeler.config import LabelerConfig
+
+    try:
+        for n in names:
+            variant_config(LabelerConfig(), n)
+        names_dirs = [d.name for d in a.sequences]
+        if len(set(names_dirs)) != len(names_dirs):
+            raise SweepError("sequences: two folders share a name (the cache is keyed by it)")
+        for d in a.sequences:
+            if not d.is_dir():
+                raise SweepError(f"sequences: {d} is not a folder")
+    except SweepError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    import torch
+
+    torch.set_num_threads(a.threads)
+    t0 = time.perf_counter()
+    counts, calib = {}, {}
+    for d in a.sequences:
+        cached = cache_sequence(d, a.out / "cache")
+        counts[d.name] = sweep_sequence(d, cached, names)
+        if a.calibration:
+            calib[d.name] = calibration_counts(d, cached)
+        if not a.quiet:
+            print(f"[{time.perf_counter() - t0:7.0f} s] {d.name}: "
+                  + " ".join(f"{n} {100 * iou(counts[d.name][n]):.1f}" for n in names), flush=True)
+    groups = a.group or [".*"]
+    try:
+        text = ("fusion sweep: C+H+G+CRF IoU x 100 of TP/FP/FN summed / sequences below 89\n"
+                + summarize(counts, names, groups))
+    except SweepError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if a.calibration:
+        for g in groups:
+            pat = re.compile(g)
+            text += "\n" + calibration_table(g, sum(v for k, v in calib.items() if pat.search(k)))
+    print(text)
+    a.out.mkdir(parents=True, exist_ok=True)
+    tmp = a.out / "fusion_sweep.json.part"
+    tmp.write_text(json.dumps({"variants": {n: VARIANTS[n] for n in names}, "groups": groups,
+                               "counts": counts, "seconds": time.perf_counter() - t0,
+                               "calibration": {k: v.tolist() for k, v in calib.items()}}, indent=1))
+    tmp.rename(a.out / "fusion_sweep.json")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

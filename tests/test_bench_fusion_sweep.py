@@ -1,0 +1,94 @@
+"""The fusion sweep (bench.fusion_sweep) re-fuses cached cues: its counts are a full
+labelling's, its cache is reused, and a variant that would move a cue is refused."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bench import fusion_sweep
+from bench.fusion_sweep import SweepError, VARIANTS, iou, summarize, variant_config
+
+
+def _full_counts(seq_dir, cfg):
+    from roadtrace.core.metrics import confusion
+    from roadtrace.labeler.layouts import open_sequence
+    from roadtrace.labeler.pipeline import Autolabeler
+
+    seq = open_sequence(str(seq_dir))
+    al = Autolabeler(cfg)
+    out = []
+    for i in range(len(seq)):
+        c = confusion(al.label(seq[i]).mask, seq[i].gt_mask)
+        out.append([c.tp, c.fp, c.fn])
+    return out
+
+
+def test_the_sweep_counts_are_a_full_labelling_and_its_cache_is_reused(small_suburb, tmp_path, monkeypatch, capsys):
+    from roadtrace.labeler.layouts import open_sequence
+
+    out = tmp_path / "sweep"
+    names = ["default", "camera-confidence", "lidar-w0.5"]
+    assert fusion_sweep.main([str(out), str(small_suburb), "--variants", ",".join(names), "--threads", "2",
+                              "--quiet"]) == 0
+    got = json.loads((out / "fusion_sweep.json").read_text())["counts"][small_suburb.name]
+    base = open_sequence(str(small_suburb)).config
+    for n in names:  # what Autolabeler gives with the variant's configuration, frame by frame
+        assert got[n] == _full_counts(small_suburb, variant_config(base, n)), n
+    assert got["default"] != got["camera-confidence"]  # the variant moved the mask
+    assert "below 89" in capsys.readouterr().out
+    # a second run reads the cache and labels nothing
+    assert (out / "cache" / f"{small_suburb.name}.npz").exists()
+
+    def no_labelling(*a, **k):
+        raise AssertionError("relabelled although the cache exists")
+    monkeypatch.setattr("roadtrace.labeler.pipeline.Autolabeler.label", no_labelling)
+    assert fusion_sweep.main([str(out), str(small_suburb), "--variants", "default", "--quiet",
+                              "--calibration"]) == 0
+    res = json.loads((out / "fusion_sweep.json").read_text())
+    assert res["counts"][small_suburb.name]["default"] == got["default"]
+    assert not list((out / "cache").glob("*.part"))
+    # the calibration counts: every pixel where both cues are known, binned by both labels
+    z = np.load(out / "cache" / f"{small_suburb.name}.npz")
+    seq = open_sequence(str(small_suburb))
+    both = np.isfinite(z["lidar"]) & np.isfinite(z["camera"])
+    gt = np.stack([seq[i].gt_mask for i in range(len(seq))])
+    cal = np.asarray(res["calibration"][small_suburb.name])
+    assert cal.shape == (2, 5, 5) and cal[1].sum() == both.sum() and cal[0].sum() == (both & gt).sum()
+    sure = both & (z["lidar"] >= 0.8) & (z["camera"] >= 0.8)
+    assert cal[1, 4, 4] == sure.sum() and cal[0, 4, 4] == (sure & gt).sum()
+    assert "P(ground-truth road | l_lidar row, l_cam column)" in capsys.readouterr().out
+
+
+def test_variants_move_only_the_fusion_and_the_crf():
+    from roadtrace.labeler.config import LabelerConfig
+
+    base = LabelerConfig()
+    for n, over in VARIANTS.items():
+        assert all(k.startswith(("fusion_", "crf")) for k in over), n
+        variant_config(base, n)  # every variant is a valid configuration
+    with pytest.raises(SweepError, match="variants: unknown 'max'"):
+        variant_config(base, "max")
+    VARIANTS["_bad"] = dict(camera_side_negatives=2.0)
+    try:
+        with pytest.raises(SweepError, match="'_bad' moves camera_side_negatives, which changes the cached cues"):
+            variant_config(base, "_bad")
+    finally:
+        del VARIANTS["_bad"]
+    # the built rule is the generalization candidate of the same name
+    from bench.generalization import CANDIDATES
+    assert variant_config(base, "camera-confidence") == base.replace(**CANDIDATES["camera-confidence"])
+
+
+def test_summary_sums_counts_and_counts_sequences_below_89(capsys):
+    counts = {"a-s1": {"v": [[90, 5, 5], [90, 5, 5]]}, "b-s1": {"v": [[80, 10, 10]]}, "a-s2": {"v": [[50, 0, 0]]}}
+    text = summarize(counts, ["v"], [".*", "-s1$"])
+    rows = text.splitlines()
+    assert rows[1].split()[1:] == ["3", f"{100 * 310 / 350:.2f}/1"]  # b-s1 (80 %) below 89
+    assert rows[2].split()[1:] == ["2", f"{100 * 260 / 300:.2f}/1"]
+    assert iou([[1, 1, 0], [1, 0, 1]]) == pytest.approx(0.5)
+    with pytest.raises(SweepError, match="--group: 'zzz' matches no sequence"):
+        summarize(counts, ["v"], ["zzz"])
+    assert fusion_sweep.main(["/tmp/x", "/nonexistent-seq", "--variants", "default"]) == 2
+    assert "sequences: /nonexistent-seq is not a folder" in capsys.readouterr().err
