@@ -49,6 +49,8 @@ VARIANTS = {
     "crf-sxy40": dict(crf_bilateral_sxy=40.0),
     "crf-sxy60": dict(crf_bilateral_sxy=60.0),
     "crf-srgb13": dict(crf_bilateral_srgb=13.0),
+    "camera-confidence+crf-sxy40": dict(fusion_mode="camera-confidence", crf_bilateral_sxy=40.0),
+    "camera-confidence+crf-sxy60": dict(fusion_mode="camera-confidence", crf_bilateral_sxy=60.0),
     # thresholded at 0.5 instead (the ablation's C+H+G row)
     "no-crf": dict(crf=False),
     "camera-confidence-no-crf": dict(fusion_mode="camera-confidence", crf=False),
