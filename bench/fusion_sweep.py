@@ -8,7 +8,9 @@ labels do not depend on them.  So a sweep over their settings need not relabel:
 
 1. Every frame of every sequence is labelled once with the sequence's configuration (the
    defaults, ``Autolabeler(seq.config)``), and its lidar and camera pixel labels are cached in
-   ``OUT/cache/SEQ.npz`` (written to a ``.part`` file, then renamed; a later run reuses it).
+   ``OUT/cache/SEQ.npz`` (written to a ``.part`` file, then renamed; a later run reuses it
+   while the configuration's cue fields and the package version are the same, else labels
+   again).
 2. For each variant (``VARIANTS``: LabelerConfig overrides of fusion and CRF fields only) the
    cached labels are fused (``labeler.fusion.fuse_lidar_camera``) and refined
    (``labeler.crf.binary_label``) exactly as ``Autolabeler`` does, and TP/FP/FN against the
@@ -29,6 +31,7 @@ import json
 import re
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -78,15 +81,28 @@ def variant_config(base, name: str):
     return base.replace(**over)
 
 
+def cue_key(cfg) -> str:
+    """What the cached cues depend on: every configuration field but the sweepable ones, and
+    the package's version (a cache made under other defaults is not reused)."""
+    import roadtrace
+
+    cues = {k: v for k, v in asdict(cfg).items() if not sweepable(k)}
+    return json.dumps({"roadtrace": roadtrace.__version__, "config": cues}, sort_keys=True, default=str)
+
+
 def cache_sequence(seq_dir: Path, cache_dir: Path) -> Path:
     """Label every frame of ``seq_dir`` once and store its lidar and camera pixel labels."""
     from roadtrace.labeler.layouts import open_sequence
     from roadtrace.labeler.pipeline import Autolabeler
 
     out = cache_dir / f"{seq_dir.name}.npz"
-    if out.exists():
-        return out
     seq = open_sequence(str(seq_dir))
+    key = cue_key(seq.config)
+    if out.exists():
+        with np.load(out) as z:
+            if "key" in z and str(z["key"]) == key:
+                return out
+        print(f"{out}: made with another cue configuration; labelling again", file=sys.stderr)
     al = Autolabeler(seq.config)
     lidar, camera = [], []
     for i in range(len(seq)):
@@ -100,7 +116,7 @@ def cache_sequence(seq_dir: Path, cache_dir: Path) -> Path:
     cache_dir.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".part")
     with open(tmp, "wb") as fh:
-        np.savez_compressed(fh, lidar=np.stack(lidar), camera=np.stack(camera))
+        np.savez_compressed(fh, lidar=np.stack(lidar), camera=np.stack(camera), key=np.array(key))
     tmp.rename(out)
     return out
 
@@ -214,8 +230,12 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     counts, calib = {}, {}
     for d in a.sequences:
-        cached = cache_sequence(d, a.out / "cache")
-        counts[d.name] = sweep_sequence(d, cached, names)
+        try:
+            cached = cache_sequence(d, a.out / "cache")
+            counts[d.name] = sweep_sequence(d, cached, names)
+        except SweepError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
         if a.calibration:
             calib[d.name] = calibration_counts(d, cached)
         if not a.quiet:

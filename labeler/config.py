@@ -177,7 +177,7 @@ class LabelerConfig:
     # | "camera-confidence" (the camera weighs 2 |2 l_cam - 1| + 0.1 against the lidar's
     # fusion_lidar_weight; docs/camera-tuning.md "Where the camera is sure")
     # "mean": the lidar label's weight against the camera's 1 where both are known; 1 is the
-    # paper's mean.  0.5 (the camera twice the lidar) was measured on the four protocol seeds:
+    # paper's mean ("camera-confidence": against the camera's 2 |2 l_cam - 1| + 0.1).  0.5 (the camera twice the lidar) was measured on the four protocol seeds:
     # the tuning seeds +1.5 / +0.6, the report seeds +0.4 / -0.2, parked -0.7 / -1.5
     # and at 612x200 the report seeds -1.2 (docs/camera-tuning.md "The lidar's weight in the
     # fusion"): not a default.

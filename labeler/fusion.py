@@ -91,13 +91,17 @@ def _pairwise(l_lidar, l_cam, both, unknown: float) -> np.ndarray:
     return out.astype(np.float32)
 
 
+def _lidar_weight(lidar_weight: float) -> np.float32:
+    if not (np.isfinite(lidar_weight) and lidar_weight > 0):
+        raise FusionError(f"fusion_lidar_weight: must be > 0, got {lidar_weight}")
+    return np.float32(lidar_weight)
+
+
 def weighted_fusion(l_lidar: np.ndarray, l_cam: np.ndarray, lidar_weight: float,
                     unknown: float = 0.0) -> np.ndarray:
     """Where both are known: (w l_lidar + l_cam) / (w + 1), w = ``lidar_weight`` (1: the
     paper's mean); either one alone where only it is known; ``unknown`` where neither."""
-    if not (np.isfinite(lidar_weight) and lidar_weight > 0):
-        raise FusionError(f"fusion_lidar_weight: must be > 0, got {lidar_weight}")
-    w = np.float32(lidar_weight)
+    w = _lidar_weight(lidar_weight)
     return _pairwise(l_lidar, l_cam, lambda l0, c0: (w * l0 + c0) / (w + 1), unknown)
 
 
@@ -106,9 +110,7 @@ def camera_confidence_fusion(l_lidar: np.ndarray, l_cam: np.ndarray, lidar_weigh
     """Where both are known: (w l_lidar + c l_cam) / (w + c), c = ``CAMERA_CONFIDENCE_SCALE``
     |2 l_cam - 1| + ``CAMERA_CONFIDENCE_FLOOR``, w = ``lidar_weight``; either one alone where
     only it is known; ``unknown`` where neither."""
-    if not (np.isfinite(lidar_weight) and lidar_weight > 0):
-        raise FusionError(f"fusion_lidar_weight: must be > 0, got {lidar_weight}")
-    w = np.float32(lidar_weight)
+    w = _lidar_weight(lidar_weight)
 
     def both(l0, c0):
         wc = np.float32(CAMERA_CONFIDENCE_SCALE) * np.abs(2.0 * c0 - 1.0) + np.float32(CAMERA_CONFIDENCE_FLOOR)

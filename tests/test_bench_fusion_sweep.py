@@ -59,6 +59,17 @@ def test_the_sweep_counts_are_a_full_labelling_and_its_cache_is_reused(small_sub
     sure = both & (z["lidar"] >= 0.8) & (z["camera"] >= 0.8)
     assert cal[1, 4, 4] == sure.sum() and cal[0, 4, 4] == (sure & gt).sum()
     assert "P(ground-truth road | l_lidar row, l_cam column)" in capsys.readouterr().out
+    # a cache made under another cue configuration is not reused
+    from bench.fusion_sweep import cache_sequence, cue_key
+
+    assert cue_key(base) != cue_key(base.replace(camera_side_negatives=2.0))
+    assert cue_key(base) == cue_key(base.replace(fusion_mode="camera-confidence", crf_bilateral_sxy=40.0))
+    stale = out / "cache" / f"{small_suburb.name}.npz"
+    with np.load(stale) as zz:
+        np.savez_compressed(stale, lidar=zz["lidar"], camera=zz["camera"], key=np.array("other"))
+    with pytest.raises(AssertionError, match="relabelled although the cache exists"):
+        cache_sequence(small_suburb, out / "cache")
+    assert "made with another cue configuration" in capsys.readouterr().err
 
 
 def test_variants_move_only_the_fusion_and_the_crf():
