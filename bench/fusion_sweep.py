@@ -36,38 +36,38 @@ from pathlib import Path
 
 import numpy as np
 
-# LabelerConfig overrides; each may move only SWEEPABLE fields.
+from bench.generalization import CANDIDATES, iou as _iou
+
+SWEEPABLE_PREFIXES = ("fusion_", "crf")
+BELOW = 0.89
+
+
+def sweepable(name: str) -> bool:
+    return name.startswith(SWEEPABLE_PREFIXES)
+
+
+# LabelerConfig overrides; each may move only sweepable fields.  Every generalization candidate
+# that moves only those is a variant of the same name (so their counts agree), then a grid.
 VARIANTS = {
-    "default": {},
+    **{n: over for n, over in CANDIDATES.items() if all(sweepable(k) for k in over)},
     "mean": dict(fusion_mode="mean", fusion_lidar_weight=1.0),
     # the paper's mean with the lidar weighing w against the camera's 1
     **{f"lidar-w{w:g}": dict(fusion_mode="mean", fusion_lidar_weight=w)
-       for w in (0.25, 0.35, 0.5, 0.7, 0.75, 1.4, 2.0)},
+       for w in (0.25, 0.35, 0.7, 1.4, 2.0)},
     "confidence": dict(fusion_mode="confidence", fusion_lidar_weight=1.0),
-    "camera-confidence": dict(fusion_mode="camera-confidence", fusion_lidar_weight=1.0),
-    # the camera's sureness against a lidar weighing w (1: the built rule)
+    # the camera's sureness against a lidar weighing w (1: the built rule, "camera-confidence")
     **{f"camera-confidence-w{w:g}": dict(fusion_mode="camera-confidence", fusion_lidar_weight=w)
        for w in (0.5, 0.7, 1.4, 2.0)},
-    # the dense CRF's bilateral kernel (as the generalization candidates of these names)
-    "crf-sxy40": dict(crf_bilateral_sxy=40.0),
-    "crf-sxy60": dict(crf_bilateral_sxy=60.0),
-    "crf-srgb13": dict(crf_bilateral_srgb=13.0),
     "camera-confidence+crf-sxy40": dict(fusion_mode="camera-confidence", crf_bilateral_sxy=40.0),
     "camera-confidence+crf-sxy60": dict(fusion_mode="camera-confidence", crf_bilateral_sxy=60.0),
     # thresholded at 0.5 instead (the ablation's C+H+G row)
     "no-crf": dict(crf=False),
     "camera-confidence-no-crf": dict(fusion_mode="camera-confidence", crf=False),
 }
-SWEEPABLE_PREFIXES = ("fusion_", "crf")
-BELOW = 0.89
 
 
 class SweepError(ValueError):
     """A bad variant or sequence; the message names it."""
-
-
-def sweepable(name: str) -> bool:
-    return name.startswith(SWEEPABLE_PREFIXES)
 
 
 def variant_config(base, name: str):
@@ -121,8 +121,11 @@ def cache_sequence(seq_dir: Path, cache_dir: Path) -> Path:
     return out
 
 
-def sweep_sequence(seq_dir: Path, cached: Path, names: list[str]) -> dict[str, list[list[int]]]:
-    """Per variant, the per-frame [tp, fp, fn] of the fused and refined cached labels."""
+def sweep_sequence(seq_dir: Path, cached: Path, names: list[str], calibration: bool = False,
+                   bins: int = 5) -> tuple[dict[str, list[list[int]]], np.ndarray | None]:
+    """Per variant, the per-frame [tp, fp, fn] of the fused and refined cached labels; with
+    ``calibration`` also (2, bins, bins): ground-truth road pixels and all pixels per (l_lidar
+    bin, l_cam bin) over the pixels where both cached labels are known (else None)."""
     from roadtrace.core.metrics import confusion
     from roadtrace.labeler.crf import binary_label
     from roadtrace.labeler.fusion import fuse_lidar_camera
@@ -130,37 +133,29 @@ def sweep_sequence(seq_dir: Path, cached: Path, names: list[str]) -> dict[str, l
 
     seq = open_sequence(str(seq_dir))
     cfgs = {n: variant_config(seq.config, n) for n in names}
-    z = np.load(cached)
-    if len(z["lidar"]) != len(seq):
-        raise SweepError(f"{cached}: {len(z['lidar'])} cached frames, the sequence has {len(seq)}")
+    with np.load(cached) as z:  # each z[key] decompresses the whole array: read them once
+        lidar, camera = z["lidar"], z["camera"]
+    if len(lidar) != len(seq):
+        raise SweepError(f"{cached}: {len(lidar)} cached frames, the sequence has {len(seq)}")
     out = {n: [] for n in names}
+    calib = np.zeros(2 * bins * bins, np.int64) if calibration else None
     for i in range(len(seq)):
         f = seq[i]
-        ll, lc = z["lidar"][i], z["camera"][i]
+        ll, lc = lidar[i], camera[i]
         for n, cfg in cfgs.items():
             soft = fuse_lidar_camera(ll, lc, unknown=0.0, mode=cfg.fusion_mode,
                                      lidar_weight=cfg.fusion_lidar_weight)
             c = confusion(binary_label(f.image, soft, cfg), f.gt_mask)
             out[n].append([c.tp, c.fp, c.fn])
-    return out
-
-
-def calibration_counts(seq_dir: Path, cached: Path, bins: int = 5) -> np.ndarray:
-    """(2, bins, bins): ground-truth road pixels and all pixels per (l_lidar bin, l_cam bin),
-    over the pixels where both cached labels are known."""
-    from roadtrace.labeler.layouts import open_sequence
-
-    seq = open_sequence(str(seq_dir))
-    z = np.load(cached)
-    out = np.zeros((2, bins, bins), np.int64)
-    for i in range(len(seq)):
-        ll, lc, gt = z["lidar"][i], z["camera"][i], seq[i].gt_mask
-        k = np.isfinite(ll) & np.isfinite(lc)
-        a = np.clip((ll[k] * bins).astype(np.int64), 0, bins - 1)
-        b = np.clip((lc[k] * bins).astype(np.int64), 0, bins - 1)
-        np.add.at(out[0], (a, b), gt[k].astype(np.int64))
-        np.add.at(out[1], (a, b), 1)
-    return out
+        if calibration:
+            k = np.isfinite(ll) & np.isfinite(lc)
+            cell = (np.clip((ll[k] * bins).astype(np.int64), 0, bins - 1) * bins
+                    + np.clip((lc[k] * bins).astype(np.int64), 0, bins - 1))
+            calib += np.bincount(cell + bins * bins * f.gt_mask[k].astype(np.int64), minlength=2 * bins * bins)
+    if calibration:  # [road, all]: the second half counted road pixels only
+        road = calib[bins * bins:]
+        calib = np.stack([road, road + calib[:bins * bins]]).reshape(2, bins, bins)
+    return out, calib
 
 
 def calibration_table(title: str, c: np.ndarray) -> str:
@@ -176,8 +171,8 @@ def calibration_table(title: str, c: np.ndarray) -> str:
 
 
 def iou(frames) -> float:
-    tp, fp, fn = np.sum(np.asarray(frames, np.int64).reshape(-1, 3), axis=0)
-    return float(tp / (tp + fp + fn)) if tp + fp + fn else float("nan")
+    """The protocol's IoU (``bench.generalization.iou``) of per-frame counts summed."""
+    return float(_iou(np.sum(np.asarray(frames, np.int64).reshape(-1, 3), axis=0)))
 
 
 def summarize(counts: dict, names: list[str], groups: list[str]) -> str:
@@ -232,12 +227,12 @@ def main(argv=None) -> int:
     for d in a.sequences:
         try:
             cached = cache_sequence(d, a.out / "cache")
-            counts[d.name] = sweep_sequence(d, cached, names)
+            counts[d.name], cal = sweep_sequence(d, cached, names, calibration=a.calibration)
         except SweepError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
         if a.calibration:
-            calib[d.name] = calibration_counts(d, cached)
+            calib[d.name] = cal
         if not a.quiet:
             print(f"[{time.perf_counter() - t0:7.0f} s] {d.name}: "
                   + " ".join(f"{n} {100 * iou(counts[d.name][n]):.1f}" for n in names), flush=True)

@@ -173,14 +173,15 @@ class LabelerConfig:
     # lower than the lidar-taught one; 0.5: only where it calls the patch non-road).
     camera_trajectory_check_below: float = 1.0
     # --- 12. fusion --------------------------------------------------------------------------
-    fusion_mode: str = "mean"  # "mean" (paper) | "confidence" (lidar weighs |2 l - 1|)
-    # | "camera-confidence" (the camera weighs 2 |2 l_cam - 1| + 0.1 against the lidar's
-    # fusion_lidar_weight; docs/camera-tuning.md "Where the camera is sure")
-    # "mean": the lidar label's weight against the camera's 1 where both are known; 1 is the
-    # paper's mean ("camera-confidence": against the camera's 2 |2 l_cam - 1| + 0.1).  0.5 (the camera twice the lidar) was measured on the four protocol seeds:
-    # the tuning seeds +1.5 / +0.6, the report seeds +0.4 / -0.2, parked -0.7 / -1.5
-    # and at 612x200 the report seeds -1.2 (docs/camera-tuning.md "The lidar's weight in the
-    # fusion"): not a default.
+    # "mean" (paper) | "confidence" (the lidar weighs |2 l - 1| against the camera's 0.5) |
+    # "camera-confidence" (the camera weighs 2 |2 l_cam - 1| + 0.1 against the lidar's
+    # fusion_lidar_weight; measured, not a default: docs/camera-tuning.md "Where the camera is sure")
+    fusion_mode: str = "mean"
+    # The lidar label's weight where both are known: against the camera's 1 in "mean" (1 is the
+    # paper's mean) and against 2 |2 l_cam - 1| + 0.1 in "camera-confidence".  0.5 in "mean" (the
+    # camera twice the lidar) was measured on the four protocol seeds: the tuning seeds +1.5 /
+    # +0.6, the report seeds +0.4 / -0.2, parked -0.7 / -1.5 and at 612x200 the report seeds -1.2
+    # (docs/camera-tuning.md "The lidar's weight in the fusion"): not a default.
     fusion_lidar_weight: float = 1.0
     # --- 13. dense CRF -----------------------------------------------------------------------
     crf: bool = True

@@ -121,15 +121,15 @@ def camera_confidence_fusion(l_lidar: np.ndarray, l_cam: np.ndarray, lidar_weigh
 def fuse_lidar_camera(l_lidar: np.ndarray | None, l_cam: np.ndarray | None,
                       unknown: float = 0.0, mode: str = "mean", lidar_weight: float = 1.0) -> np.ndarray:
     """Step 12 by ``mode``: ``"mean"`` (the paper: mean where both are known, either one
-    alone where only it is; with ``lidar_weight`` != 1 a weighted mean, ``weighted_fusion``)
+    alone where only it is: ``weighted_fusion``, at ``lidar_weight`` 1 the mean to the bit)
     or ``"confidence"`` (``confidence_fusion``) or ``"camera-confidence"``
     (``camera_confidence_fusion``, with ``lidar_weight``).  A ``None`` label (a component
     that is off or produced nothing) leaves the other alone."""
     if mode not in FUSION_MODES:
         raise FusionError(f"fusion_mode: must be one of {FUSION_MODES}, got {mode!r}")
-    if l_lidar is None or l_cam is None or (mode == "mean" and lidar_weight == 1.0):
+    if l_lidar is None or l_cam is None:
         return fuse_labels([l_lidar, l_cam], unknown=unknown)
-    if mode == "mean":
+    if mode == "mean":  # at weight 1 the paper's mean, equal to fuse_labels to the bit
         return weighted_fusion(l_lidar, l_cam, lidar_weight, unknown=unknown)
     if mode == "camera-confidence":
         return camera_confidence_fusion(l_lidar, l_cam, lidar_weight, unknown=unknown)

@@ -95,6 +95,22 @@ def test_weighted_fusion_by_hand_and_its_config():
         LabelerConfig(fusion_mode="confidence", fusion_lidar_weight=0.5)
 
 
+def test_the_two_label_mean_is_fuse_labels_to_the_bit():
+    """fuse_lidar_camera's mean of two labels (weighted_fusion at weight 1) equals fuse_labels,
+    NaN patterns and the unknown value included."""
+    rng = np.random.default_rng(3)
+    lidar = rng.random((37, 53)).astype(np.float32)
+    cam = rng.random((37, 53)).astype(np.float32)
+    lidar[rng.random(lidar.shape) < 0.3] = NAN
+    cam[rng.random(cam.shape) < 0.2] = NAN
+    lidar[:3] = NAN  # some pixels where neither is known
+    cam[:2] = NAN
+    for unknown in (0.0, NAN):
+        np.testing.assert_array_equal(fuse_lidar_camera(lidar, cam, unknown=unknown),
+                                      fuse_labels([lidar, cam], unknown=unknown))
+    assert fuse_lidar_camera(lidar, cam).dtype == np.float32
+
+
 def test_camera_confidence_fusion_by_hand_and_its_config():
     """fusion_mode "camera-confidence": the camera weighs 2 |2 l_cam - 1| + 0.1 against the
     lidar's fusion_lidar_weight; a sure camera outvotes a sure lidar, an unsure one defers."""
