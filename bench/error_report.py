@@ -99,7 +99,8 @@ def frame_errors(mask: np.ndarray, gt: np.ndarray, traj: np.ndarray, bands=BANDS
     dist = distance_beside(traj)
     return {"all": [c.tp, c.fp, c.fn], "reached": [cr.tp, cr.fp, cr.fn],
             "road": int(g.sum()), "reached_road": int(reach.sum()),
-            "road_bands": band_counts(dist, g, bands), "fp_bands": band_counts(dist, m & ~g, bands), "fn_bands": band_counts(dist, ~m & g, bands)}
+            "road_bands": band_counts(dist, g, bands), "fp_bands": band_counts(dist, m & ~g, bands),
+            "fn_bands": band_counts(dist, ~m & g, bands)}
 
 
 def _sum(frames: list[dict]) -> dict:
@@ -122,6 +123,7 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", default=None, help="write the per-frame counts here")
     a = p.parse_args(argv)
+    from roadtrace.core.errors import RoadtraceError
     from roadtrace.labeler.config import ConfigError, read_params
 
     try:
@@ -131,13 +133,17 @@ def main(argv=None) -> int:
         return 2
     import torch
 
-    from roadtrace.labeler.layouts import open_sequence
+    from roadtrace.labeler.layouts import LayoutError, open_sequence
     from roadtrace.labeler.pipeline import Autolabeler
 
     torch.set_num_threads(a.threads)
     res = {}
     for d in a.sequences:
-        seq = open_sequence(d, overrides=overrides)
+        try:
+            seq = open_sequence(d, overrides=overrides)
+        except (RoadtraceError, LayoutError, OSError) as e:
+            print(f"{d}: {e}", file=sys.stderr)
+            return 2
         al = Autolabeler(seq.config)
         frames = []
         for i in range(len(seq)):
@@ -153,12 +159,12 @@ def main(argv=None) -> int:
     names = (["inside"] + [f"{BANDS[i]:g}-{BANDS[i + 1]:g}" for i in range(len(BANDS) - 1)]
              + [f">{BANDS[-1]:g}", "no traj"])
     print("error report: IoU x 100 (TP/FP/FN summed); reached: the unreached road left out; ceiling: "
-          "|reached road| / |road|; the ground truth's road, false and missed road in thousands of pixels by distance beside the "
-          "trajectory, in its widths per row")
+          "|reached road| / |road|; the ground truth's road, false and missed road in thousands of "
+          "pixels by distance beside the trajectory, in its widths per row")
     print(f"{'sequence':34s} {'IoU':>6s} {'reached':>7s} {'ceiling':>7s}  {'':6s}" + "".join(f"{n:>8s}" for n in names))
     for name, frames in res.items():
         s = _sum(frames)
-        ceil = 100.0 * s["reached_road"] / max(s["road"], 1)
+        ceil = 100.0 * s["reached_road"] / s["road"] if s["road"] else 100.0  # no road: nothing to miss
         for k, lab in (("road_bands", "road"), ("fp_bands", "false"), ("fn_bands", "missed")):
             head = (f"{name:34s} {_iou(s['all']):6.1f} {_iou(s['reached']):7.1f} {ceil:7.1f}  " if k == "road_bands"
                     else " " * 58)

@@ -92,3 +92,5 @@ def test_a_sequence_without_ground_truth_is_refused(tmp_path, capsys):
     assert error_report.main([str(d), "--json", str(tmp_path / "e.json")]) == 2
     assert "no ground truth" in capsys.readouterr().err
     assert not (tmp_path / "e.json").exists()
+    assert error_report.main([str(tmp_path / "nowhere")]) == 2
+    assert "nowhere" in capsys.readouterr().err
