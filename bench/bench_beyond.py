@@ -34,7 +34,6 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 
@@ -74,9 +73,9 @@ def _mask_scores(tp, fp, fn) -> dict:
 def other_segment(gt: np.ndarray, traj_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(other, median): GT road components the trajectory mask does not touch, and per row
     the non-road pixels between the ego road and the other segment."""
-    n, lab = cv2.connectedComponents(gt.astype(np.uint8), connectivity=8)
-    ego_ids = np.unique(lab[traj_mask & gt])
-    ego = np.isin(lab, ego_ids[ego_ids > 0])
+    from bench.error_report import reached_road
+
+    ego = reached_road(gt, traj_mask)
     other = gt & ~ego
     median = np.zeros_like(gt)
     cols = np.arange(gt.shape[1])

@@ -38,12 +38,11 @@ BANDS = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
 
 
 def trajectory_mask(polygon_uv: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray:
-    """(H, W) bool: the trajectory polygon (pixel coordinates (n, 2) u, v) filled; None or
-    fewer than 3 vertices: empty."""
-    m = np.zeros(shape, np.uint8)
-    if polygon_uv is not None and len(polygon_uv) >= 3:
-        cv2.fillPoly(m, [np.round(np.asarray(polygon_uv, float)).astype(np.int32)], 1)
-    return m.astype(bool)
+    """(H, W) bool: the trajectory polygon (pixel coordinates (n, 2) u, v) filled
+    (``labeler.trajectory.fill_polygon``); None or fewer than 3 vertices: empty."""
+    from roadtrace.labeler.trajectory import fill_polygon
+
+    return fill_polygon(np.zeros((0, 2)) if polygon_uv is None else polygon_uv, shape)
 
 
 def distance_beside(traj: np.ndarray) -> np.ndarray:
