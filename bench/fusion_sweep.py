@@ -23,6 +23,14 @@ labels do not depend on them.  So a sweep over their settings need not relabel:
 
 A variant equal to a ``bench.generalization`` candidate prints that candidate's C+H+G+CRF
 counts (``tests/test_bench_fusion_sweep.py`` checks it against a full labelling).
+
+**Drives without ground truth** (a real drive: a KITTI raw drive folder, a KITTI-360 or
+winter-layout sequence) are swept too.  No IoU can be counted there, so for them the sweep
+prints what each variant does to the first variant's mask: its road pixels, the pixels it
+removes from and adds to the first's (``drift``: per frame [road, removed, added]), and with
+``--calibration`` the removed pixels by (l_lidar, l_cam) bin: which cue the variant overrules.
+``--overlays DIR`` writes, per variant and frame, the image with the pixels it removes red and
+those it adds green (what to look at before a fusion rule becomes a default).
 """
 from __future__ import annotations
 
@@ -107,8 +115,6 @@ def cache_sequence(seq_dir: Path, cache_dir: Path) -> Path:
     lidar, camera = [], []
     for i in range(len(seq)):
         f = seq[i]
-        if f.gt_mask is None:
-            raise SweepError(f"{seq_dir}: frame {f.name} has no ground truth")
         lab = al.label(f)
         shape = (f.height, f.width)
         lidar.append(np.full(shape, np.nan, np.float32) if lab.lidar is None else lab.lidar)
@@ -121,11 +127,39 @@ def cache_sequence(seq_dir: Path, cache_dir: Path) -> Path:
     return out
 
 
+def label_bins(ll: np.ndarray, lc: np.ndarray, bins: int) -> np.ndarray:
+    """The (l_lidar bin * bins + l_cam bin) cell of every pixel; the caller keeps the known ones."""
+    return (np.clip((np.nan_to_num(ll) * bins).astype(np.int64), 0, bins - 1) * bins
+            + np.clip((np.nan_to_num(lc) * bins).astype(np.int64), 0, bins - 1))
+
+
+def drift_counts(first: np.ndarray, mask: np.ndarray) -> list[int]:
+    """[road pixels of ``mask``, pixels of ``first``'s road it removes, pixels it adds]."""
+    first, mask = first.astype(bool), mask.astype(bool)
+    return [int(mask.sum()), int((first & ~mask).sum()), int((mask & ~first).sum())]
+
+
+def diff_overlay(image: np.ndarray, first: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``image`` (RGB) with the road both masks share tinted cyan, the pixels ``mask`` removes
+    from ``first`` red and those it adds green."""
+    first, mask = first.astype(bool), mask.astype(bool)
+    out = image.astype(np.float32).copy()
+    both = first & mask
+    out[both] = 0.6 * out[both] + 0.4 * np.array([0, 255, 255], np.float32)
+    out[first & ~mask] = (255, 0, 0)
+    out[mask & ~first] = (0, 255, 0)
+    return out.astype(np.uint8)
+
+
 def sweep_sequence(seq_dir: Path, cached: Path, names: list[str], calibration: bool = False,
-                   bins: int = 5) -> tuple[dict[str, list[list[int]]], np.ndarray | None]:
-    """Per variant, the per-frame [tp, fp, fn] of the fused and refined cached labels; with
-    ``calibration`` also (2, bins, bins): ground-truth road pixels and all pixels per (l_lidar
-    bin, l_cam bin) over the pixels where both cached labels are known (else None)."""
+                   bins: int = 5, overlays: Path | None = None) -> dict:
+    """Sweep one sequence's cached labels.  Returns ``counts`` (per variant the per-frame [tp,
+    fp, fn]; None for a sequence without ground truth), ``drift`` (per variant the per-frame
+    ``drift_counts`` against the first variant's mask) and, with ``calibration``,
+    ``calibration``: (2, bins, bins) ground-truth road pixels and all pixels per (l_lidar bin,
+    l_cam bin) where both labels are known (None without ground truth), and ``removed``: per
+    variant, (bins, bins) counts of the known pixels it removes from the first's mask.  A
+    sequence whose frames have ground truth on some frames only is refused."""
     from roadtrace.core.metrics import confusion
     from roadtrace.labeler.crf import binary_label
     from roadtrace.labeler.fusion import fuse_lidar_camera
@@ -137,36 +171,83 @@ def sweep_sequence(seq_dir: Path, cached: Path, names: list[str], calibration: b
         lidar, camera = z["lidar"], z["camera"]
     if len(lidar) != len(seq):
         raise SweepError(f"{cached}: {len(lidar)} cached frames, the sequence has {len(seq)}")
-    out = {n: [] for n in names}
-    calib = np.zeros(2 * bins * bins, np.int64) if calibration else None
-    for i in range(len(seq)):
-        f = seq[i]
+    frames = [seq[i] for i in range(len(seq))]
+    has_gt = [f.gt_mask is not None for f in frames]
+    if any(has_gt) and not all(has_gt):
+        raise SweepError(f"{seq_dir}: frame {frames[has_gt.index(False)].name} has no ground truth, "
+                         f"frame {frames[has_gt.index(True)].name} has")
+    gt = all(has_gt)
+    counts = {n: [] for n in names} if gt else None
+    drift = {n: [] for n in names}
+    calib = np.zeros(2 * bins * bins, np.int64) if calibration and gt else None
+    removed = {n: np.zeros(bins * bins, np.int64) for n in names} if calibration else None
+    for i, f in enumerate(frames):
         ll, lc = lidar[i], camera[i]
+        known = np.isfinite(ll) & np.isfinite(lc)
+        cell = label_bins(ll, lc, bins)
+        first = None
         for n, cfg in cfgs.items():
             soft = fuse_lidar_camera(ll, lc, unknown=0.0, mode=cfg.fusion_mode,
                                      lidar_weight=cfg.fusion_lidar_weight)
-            c = confusion(binary_label(f.image, soft, cfg), f.gt_mask)
-            out[n].append([c.tp, c.fp, c.fn])
-        if calibration:
-            k = np.isfinite(ll) & np.isfinite(lc)
-            cell = (np.clip((ll[k] * bins).astype(np.int64), 0, bins - 1) * bins
-                    + np.clip((lc[k] * bins).astype(np.int64), 0, bins - 1))
-            calib += np.bincount(cell + bins * bins * f.gt_mask[k].astype(np.int64), minlength=2 * bins * bins)
-    if calibration:  # [road, all]: the second half counted road pixels only
+            mask = binary_label(f.image, soft, cfg).astype(bool)
+            first = mask if first is None else first
+            drift[n].append(drift_counts(first, mask))
+            if gt:
+                c = confusion(mask, f.gt_mask)
+                counts[n].append([c.tp, c.fp, c.fn])
+            if calibration:
+                gone = known & first & ~mask
+                removed[n] += np.bincount(cell[gone], minlength=bins * bins)
+            if overlays is not None and n != names[0]:
+                import cv2
+
+                d = overlays / n
+                d.mkdir(parents=True, exist_ok=True)
+                png = cv2.imencode(".png", cv2.cvtColor(diff_overlay(f.image, first, mask), cv2.COLOR_RGB2BGR))[1]
+                (d / f"{seq_dir.name}_{f.name}.png").write_bytes(png.tobytes())
+        if calibration and gt:
+            k = known
+            calib += np.bincount(cell[k] + bins * bins * f.gt_mask[k].astype(np.int64), minlength=2 * bins * bins)
+    if calib is not None:  # [road, all]: the second half counted road pixels only
         road = calib[bins * bins:]
         calib = np.stack([road, road + calib[:bins * bins]]).reshape(2, bins, bins)
-    return out, calib
+    return {"counts": counts, "drift": drift, "calibration": calib,
+            "removed": None if removed is None else {n: v.reshape(bins, bins) for n, v in removed.items()}}
+
+
+def bin_table(heading: str, cells: list[list[str]]) -> str:
+    """``cells`` (bins x bins strings) as rows l_lidar by columns l_cam, under ``heading``."""
+    bins = len(cells)
+    edges = [f"{j / bins:.1f}-{(j + 1) / bins:.1f}" for j in range(bins)]
+    lines = [heading, "lidar \\ camera".ljust(16) + "".join(f"{e:>9}" for e in edges)]
+    lines += [f"{edges[j]:<16}" + "".join(f"{c:>9}" for c in cells[j]) for j in range(bins)]
+    return "\n".join(lines)
 
 
 def calibration_table(title: str, c: np.ndarray) -> str:
     """P(road | l_lidar bin, l_cam bin) as rows (lidar) by columns (camera), '-' where empty."""
     bins = c.shape[1]
-    edges = [f"{j / bins:.1f}-{(j + 1) / bins:.1f}" for j in range(bins)]
-    lines = [f"{title}: P(ground-truth road | l_lidar row, l_cam column), pixels where both are known",
-             "lidar \\ camera".ljust(16) + "".join(f"{e:>9}" for e in edges)]
-    for j in range(bins):
-        cells = [f"{c[0, j, k] / c[1, j, k]:9.2f}" if c[1, j, k] else f"{'-':>9}" for k in range(bins)]
-        lines.append(f"{edges[j]:<16}" + "".join(cells))
+    cells = [[f"{c[0, j, k] / c[1, j, k]:.2f}" if c[1, j, k] else "-" for k in range(bins)] for j in range(bins)]
+    return bin_table(f"{title}: P(ground-truth road | l_lidar row, l_cam column), pixels where both are known",
+                     cells)
+
+
+def removed_table(title: str, c: np.ndarray) -> str:
+    """Pixels a variant removes from the first variant's mask, rows l_lidar by columns l_cam."""
+    return bin_table(f"{title}: pixels removed from the first variant's mask, by l_lidar row and l_cam column",
+                     [[str(int(v)) for v in row] for row in c])
+
+
+def drift_summary(drift: dict, names: list[str]) -> str:
+    """Per sequence and variant: road pixels summed over its frames, and the pixels removed from
+    and added to the first variant's mask (also as % of the first's road)."""
+    lines = [f"{'sequence':<32}{'variant':<30}{'road px':>12}{'removed':>10}{'added':>10}{'moved %':>9}"]
+    for seq, per in drift.items():
+        base = sum(fr[0] for fr in per[names[0]])
+        for n in names:
+            road, gone, new = (sum(fr[j] for fr in per[n]) for j in range(3))
+            pct = 100 * (gone + new) / base if base else float("nan")
+            lines.append(f"{seq:<32}{n:<30}{road:>12}{gone:>10}{new:>10}{pct:>9.2f}")
     return "\n".join(lines)
 
 
@@ -196,12 +277,17 @@ def summarize(counts: dict, names: list[str], groups: list[str]) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m bench.fusion_sweep", description=__doc__.split("\n")[0])
     p.add_argument("out", type=Path)
-    p.add_argument("sequences", type=Path, nargs="+", help="native sequence folders with ground truth")
+    p.add_argument("sequences", type=Path, nargs="+",
+                   help="sequence folders: native ones with ground truth, or drives without it")
     p.add_argument("--variants", default="default,camera-confidence")
-    p.add_argument("--group", action="append", default=None, help="regex on sequence names (repeatable)")
+    p.add_argument("--group", action="append", default=None,
+                   help="regex on the names of the sequences with ground truth (repeatable)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--calibration", action="store_true",
-                   help="also print P(road | l_lidar, l_cam) per group (5 bins each)")
+                   help="also print P(road | l_lidar, l_cam) per group (5 bins each), and on drives "
+                        "without ground truth the pixels each variant removes per bin")
+    p.add_argument("--overlays", type=Path, default=None,
+                   help="write OVERLAYS/VARIANT/SEQ_FRAME.png: removed pixels red, added green")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
     names = [n for n in a.variants.split(",") if n]
@@ -223,36 +309,59 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
-    counts, calib = {}, {}
+    counts, calib, drift, removed = {}, {}, {}, {}
     for d in a.sequences:
         try:
             cached = cache_sequence(d, a.out / "cache")
-            counts[d.name], cal = sweep_sequence(d, cached, names, calibration=a.calibration)
+            res = sweep_sequence(d, cached, names, calibration=a.calibration, overlays=a.overlays)
         except SweepError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-        if a.calibration:
-            calib[d.name] = cal
+        drift[d.name] = res["drift"]
+        if res["counts"] is not None:
+            counts[d.name] = res["counts"]
+            if a.calibration:
+                calib[d.name] = res["calibration"]
+        elif a.calibration:
+            removed[d.name] = res["removed"]
         if not a.quiet:
-            print(f"[{time.perf_counter() - t0:7.0f} s] {d.name}: "
-                  + " ".join(f"{n} {100 * iou(counts[d.name][n]):.1f}" for n in names), flush=True)
+            if res["counts"] is not None:
+                cells = [f"{n} {100 * iou(counts[d.name][n]):.1f}" for n in names]
+            else:
+                cells = [f"{n} {sum(fr[0] for fr in res['drift'][n])} px" for n in names]
+            print(f"[{time.perf_counter() - t0:7.0f} s] {d.name}: " + " ".join(cells), flush=True)
     groups = a.group or [".*"]
+    text = ""
     try:
-        text = ("fusion sweep: C+H+G+CRF IoU x 100 of TP/FP/FN summed / sequences below 89\n"
-                + summarize(counts, names, groups))
+        if counts:
+            text = ("fusion sweep: C+H+G+CRF IoU x 100 of TP/FP/FN summed / sequences below 89\n"
+                    + summarize(counts, names, groups))
+        elif a.group:
+            raise SweepError("--group: no sequence has ground truth")
     except SweepError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if a.calibration:
+    if a.calibration and counts:
         for g in groups:
             pat = re.compile(g)
             text += "\n" + calibration_table(g, sum(v for k, v in calib.items() if pat.search(k)))
+    no_gt = [k for k in drift if k not in counts]
+    if no_gt:
+        text += ("\n" if text else "") + (
+            f"without ground truth: each variant's final mask against that of {names[0]}, pixels summed over the frames\n"
+            + drift_summary({k: drift[k] for k in no_gt}, names))
+        if a.calibration:
+            for n in names[1:]:
+                text += "\n" + removed_table(f"{n}, sequences without ground truth",
+                                             sum(removed[k][n] for k in no_gt))
     print(text)
     a.out.mkdir(parents=True, exist_ok=True)
     tmp = a.out / "fusion_sweep.json.part"
     tmp.write_text(json.dumps({"variants": {n: VARIANTS[n] for n in names}, "groups": groups,
-                               "counts": counts, "seconds": time.perf_counter() - t0,
-                               "calibration": {k: v.tolist() for k, v in calib.items()}}, indent=1))
+                               "counts": counts, "drift": drift, "seconds": time.perf_counter() - t0,
+                               "calibration": {k: v.tolist() for k, v in calib.items()},
+                               "removed": {k: {n: v.tolist() for n, v in r.items()} for k, r in removed.items()}},
+                              indent=1))
     tmp.rename(a.out / "fusion_sweep.json")
     return 0
 

@@ -3,6 +3,7 @@ labelling's, its cache is reused, and a variant that would move a cue is refused
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -103,3 +104,65 @@ def test_summary_sums_counts_and_counts_sequences_below_89(capsys):
         summarize(counts, ["v"], ["zzz"])
     assert fusion_sweep.main(["/tmp/x", "/nonexistent-seq", "--variants", "default"]) == 2
     assert "sequences: /nonexistent-seq is not a folder" in capsys.readouterr().err
+
+
+KITTI_DRIVE = (Path(__file__).resolve().parent / "data" / "kitti-raw-2011_09_26_drive_0001" / "2011_09_26"
+               / "2011_09_26_drive_0001_sync")
+
+
+def test_a_drive_without_ground_truth_is_swept_by_what_each_variant_moves(tmp_path, capsys):
+    """The real KITTI drive has no ground truth: the sweep prints each variant's mask against the
+    first's (road, removed, added), equal to full labellings; the removed pixels by cue bin; and
+    overlays whose red pixels are the removed ones."""
+    import cv2
+    from roadtrace.labeler.layouts import open_sequence
+    from roadtrace.labeler.pipeline import Autolabeler
+
+    out = tmp_path / "sweep"
+    names = ["default", "camera-confidence", "lidar-w0.5"]
+    assert fusion_sweep.main([str(out), str(KITTI_DRIVE), "--variants", ",".join(names), "--threads", "2",
+                              "--quiet", "--calibration", "--overlays", str(tmp_path / "ov")]) == 0
+    text = capsys.readouterr().out
+    assert "without ground truth" in text and "below 89" not in text
+    res = json.loads((out / "fusion_sweep.json").read_text())
+    assert res["counts"] == {} and res["calibration"] == {}
+    drift = res["drift"][KITTI_DRIVE.name]
+    seq = open_sequence(str(KITTI_DRIVE))
+    masks = {n: [Autolabeler(variant_config(seq.config, n)).label(seq[i]).mask.astype(bool)
+                 for i in range(len(seq))] for n in names}
+    for n in names:
+        want = [[int(m.sum()), int((b & ~m).sum()), int((m & ~b).sum())]
+                for b, m in zip(masks["default"], masks[n])]
+        assert drift[n] == want, n
+    assert drift["default"] == [[int(m.sum()), 0, 0] for m in masks["default"]]
+    gone = sum(fr[1] for fr in drift["camera-confidence"])
+    assert gone > 0
+    # the removed pixels, binned by the cues, are at most the removed ones (some may lack a cue)
+    rem = np.asarray(res["removed"][KITTI_DRIVE.name]["camera-confidence"])
+    assert rem.shape == (5, 5) and 0 < rem.sum() <= gone
+    # overlays: red exactly where the variant removes road, none for the first variant
+    assert not (tmp_path / "ov" / "default").exists()
+    f = seq[0]
+    ov = cv2.cvtColor(cv2.imread(str(tmp_path / "ov" / "camera-confidence" / f"{KITTI_DRIVE.name}_{f.name}.png")),
+                      cv2.COLOR_BGR2RGB)
+    red = np.all(ov == (255, 0, 0), axis=-1)
+    np.testing.assert_array_equal(red, masks["default"][0] & ~masks["camera-confidence"][0])
+    assert "--group: no sequence has ground truth" in _err(fusion_sweep.main(
+        [str(out), str(KITTI_DRIVE), "--variants", "default", "--group", "x"]), capsys)
+
+
+def _err(rc, capsys):
+    assert rc == 2
+    return capsys.readouterr().err
+
+
+def test_a_sequence_with_ground_truth_on_some_frames_only_is_refused(small_suburb, tmp_path, capsys):
+    import shutil
+
+    seq = tmp_path / small_suburb.name
+    shutil.copytree(small_suburb, seq)
+    (seq / "gt" / "000002.png").unlink()
+    out = tmp_path / "sweep"
+    err = _err(fusion_sweep.main([str(out), str(seq), "--variants", "default", "--quiet"]), capsys)
+    assert "frame 000002 has no ground truth, frame 000000 has" in err
+    assert not (out / "fusion_sweep.json").exists()
