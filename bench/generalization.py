@@ -127,6 +127,12 @@ CANDIDATES = {
     # the camera weighs 2 |2 l_cam - 1| + 0.1 against the lidar's 1 (docs/camera-tuning.md
     # "Where the camera is sure")
     "camera-confidence": dict(fusion_mode="camera-confidence"),
+    # side negatives only where the lidar label (with the gradient cue) is below 0.5 / 0.8 (a
+    # lidar sure of road far beside the trajectory, a wide street's parking lane, is not
+    # overruled by the prior; 0.8 is params/kitti_raw.yaml's; docs/camera-tuning.md "Side
+    # negatives where the lidar says road")
+    "side-spare0.5": dict(camera_side_negatives_lidar_below=0.5),
+    "side-spare0.8": dict(camera_side_negatives_lidar_below=0.8),
 }
 PAIRINGS = (("C+H", "H"), ("C+G", "G"), ("C+H+G", "H+G"), ("C+H+G+CRF", "H+G+CRF"))
 

@@ -128,6 +128,15 @@ class LabelerConfig:
     camera_filter_margin: float = -0.5
     camera_side_negatives: float = 3.0
     camera_side_negatives_alone: float = 3.0  # k for the camera taught by no lidar cue
+    # Side negatives only where the lidar's patch label is below this (or unknown); None: every
+    # side patch.  The side rule is a prior for where the lidar has no say; where a lidar label
+    # with the gradient cue is sure of road far beside the trajectory (a wide street's parking
+    # lane) the prior does not overrule it.  A teacher without the gradient cue (C+H) keeps
+    # every side negative (the height cue calls any level field road).  Off by default: on the
+    # synthetic winter families it costs flush yards (seed 6 -0.6: a yard the gradient calls
+    # road far out); on for the KITTI recordings (params/kitti_raw.yaml: 0.8), whose shaded
+    # parking lane it makes road (docs/camera-tuning.md "Side negatives where the lidar says road").
+    camera_side_negatives_lidar_below: float | None = None
     # Lidar-given negatives the camera should not learn (issue 12: the G cue calls ruts, the
     # oncoming lane's tracks and the lane ridge non-road with confidence).
     # camera_negative_margin m (None: off): a model of the trajectory against the negatives
@@ -296,6 +305,9 @@ def _validate(cfg: LabelerConfig) -> None:
     if cfg.camera_height_positives is not None and not -1 <= cfg.camera_height_positives <= 1:
         raise ConfigError("camera_height_positives: must be in [-1, 1] (the trajectory model scores "
                           f"about +1 on the trajectory, -1 on the negatives) or null, got {cfg.camera_height_positives}")
+    below = cfg.camera_side_negatives_lidar_below
+    if below is not None and not 0 < below <= 1:
+        raise ConfigError(f"camera_side_negatives_lidar_below: must be in (0, 1] or null, got {below}")
     if cfg.height_downward_tolerance is not None and cfg.height_downward_tolerance < 0:
         raise ConfigError(f"height_downward_tolerance: must be >= 0 or null, got {cfg.height_downward_tolerance}")
     if cfg.occlusion_range_margin is not None and cfg.occlusion_range_margin < 0:

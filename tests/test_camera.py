@@ -1065,3 +1065,39 @@ def test_camera_taught_by_height_and_gradient_keeps_the_lane_only_the_height_cue
     with pytest.raises(Exception, match="height"):
         CameraLabeler(backbone=object(), config=base).label_from_features(f, traj, lidar=lidar,
                                                                           height=height[:-1])
+
+
+def test_side_negatives_spare_where_the_lidar_says_road():
+    """camera_side_negatives_lidar_below t (off by default; 0.8 for KITTI): a patch far beside
+    the trajectory is a side negative only where the lidar's patch label is below t or unknown
+    (a wide street's parking lane, sure road to the lidar, is not taught as background); None:
+    every far patch."""
+    assert LabelerConfig().camera_side_negatives_lidar_below is None
+    h, w = 4, 20
+    traj = np.zeros((h, w), bool)
+    traj[2:, 8:10] = True  # width 2, k = 2: side negatives at cols < 4 and > 13
+    lidar = np.full((2 * h, 2 * w), 0.5, np.float32)  # pixels, 2 x 2 per patch: neither sample
+    lidar[:, 30:36] = 0.9  # patch cols 15-17: sure-ish road to the lidar, below the 0.97 positives
+    lidar[:, 36:] = np.nan  # patch cols 18-19: unknown to the lidar
+    base = LabelerConfig(camera_side_negatives=2.0, camera_positive_filter="none", camera_filter_margin=0.0,
+                         camera_side_negatives_lidar_below=None)
+    pos0, neg0 = CameraLabeler(backbone=object(), config=base)._samples(traj, (h, w), lidar)
+    spare = base.replace(camera_side_negatives_lidar_below=0.8)
+    pos1, neg1 = CameraLabeler(backbone=object(), config=spare)._samples(traj, (h, w), lidar)
+    np.testing.assert_array_equal(pos0, pos1)  # the positives do not move
+    assert neg0[2:, 15:18].all() and not neg1[2:, 15:18].any()  # spared where the lidar says 0.9
+    assert neg1[2:, 18:].all() and neg1[2:, :4].all()  # unknown and 0.5 stay side negatives
+    np.testing.assert_array_equal(neg0 & ~neg1, np.pad(np.ones((2, 3), bool), ((2, 0), (15, 2))))
+    # a teacher with the gradient cue spares them; the height cue alone keeps every side negative
+    from roadtrace.core.components import GRADIENT, HEIGHT
+
+    for teacher, spared in (((HEIGHT, GRADIENT), True), ((GRADIENT,), True), ((HEIGHT,), False)):
+        cam = CameraLabeler(backbone=object(), config=spare, teacher=teacher)
+        assert cam.side_lidar_below == (0.8 if spared else None), teacher
+        np.testing.assert_array_equal(cam._samples(traj, (h, w), lidar)[1], neg1 if spared else neg0)
+    # at 0.95 the 0.9 patches are side negatives again
+    hi = base.replace(camera_side_negatives_lidar_below=0.95)
+    np.testing.assert_array_equal(CameraLabeler(backbone=object(), config=hi)._samples(traj, (h, w), lidar)[1], neg0)
+    for bad in (0.0, 1.5, -0.2):
+        with pytest.raises(ConfigError, match=r"camera_side_negatives_lidar_below: must be in \(0, 1\] or null"):
+            LabelerConfig(camera_side_negatives_lidar_below=bad)

@@ -40,6 +40,8 @@ LANE_FAR = (190, 215, 75, 85)
 PARKED_SUV = (102, 130, 60, 70)
 PARKED_CARS_FAR = (133, 150, 58, 66)
 BALLAST = (265, 300, 98, 118)  # beside the kerb
+# the parking lane's asphalt left of the solid edge line, in the houses' shade (read off image 0)
+PARKING_LANE = ((60, 95, 88, 94), (35, 60, 98, 104))
 TRACKS = (300, 397, 70, 115)
 
 
@@ -253,6 +255,22 @@ def test_label_of_frame0_driven_lane_road_parked_cars_and_verge_not(labels):
         assert region(lab.mask, b).mean() < 0.05
     assert region(lab.soft, PARKED_SUV).mean() < 0.3 and region(lab.soft, TRACKS).mean() < 0.3
     assert lab.mask[:40].mean() < 0.01  # nothing above the horizon
+
+
+@pytest.mark.slow
+def test_label_of_frame0_keeps_the_shaded_parking_lane(seq, labels):
+    """The parking lane lies more than 3 trajectory widths left of the trajectory and in the
+    shade, while the driven lane is in the sun: the camera's side negatives made it background
+    for the camera, and the mean with the lidar kept about half of it.  Side negatives spare
+    the patches the lidar calls road (camera_side_negatives_lidar_below 0.8): it is road."""
+    from roadtrace.labeler.pipeline import Autolabeler
+
+    assert seq.config.camera_side_negatives_lidar_below == 0.8
+    for b in PARKING_LANE:
+        assert region(labels[0].mask, b).mean() > 0.9, b
+    before = Autolabeler(seq.config.replace(camera_side_negatives_lidar_below=None)).label(seq[0])
+    assert min(region(before.mask, b).mean() for b in PARKING_LANE) < 0.6
+    assert region(labels[0].camera, PARKING_LANE[0]).mean() > region(before.camera, PARKING_LANE[0]).mean() + 0.2
 
 
 def test_future_path_length_and_minimum(seq):

@@ -235,6 +235,18 @@ class CameraLabeler:
             return c.camera_gradient_negative_margin
         return None
 
+    @property
+    def side_lidar_below(self) -> float | None:
+        """``camera_side_negatives_lidar_below`` where the teacher has the gradient cue (or is
+        not said): the gradient label walks out from the trajectory and stops at the first
+        step, so it calls a far patch road only with no step between; the height cue alone
+        calls any level ground road (a field at road height), so with it every side patch
+        stays a negative."""
+        below = self.config.camera_side_negatives_lidar_below
+        if below is None or (self.teacher is not None and GRADIENT not in self.teacher):
+            return None
+        return below
+
     def reset(self) -> None:
         """Forget the remembered reference (a new sequence starts)."""
         self.memory.reset()
@@ -307,8 +319,12 @@ class CameraLabeler:
                                     c.camera_negative_top_rows, c.camera_negatives)
         k = c.camera_side_negatives if lp is not None else max(c.camera_side_negatives,
                                                                 c.camera_side_negatives_alone)
-        if k > 0:
-            neg = (neg | side_negatives(traj, k)) & ~pos
+        side = side_negatives(traj, k)
+        below = self.side_lidar_below
+        if lp is not None and below is not None:
+            with np.errstate(invalid="ignore"):  # NaN (unknown) compares False: stays a side negative
+                side &= ~(lp >= below)
+        neg = (neg | side) & ~pos
         if lp is None:
             return pos, neg
         if features is not None and height is not None and c.camera_height_positives is not None:
@@ -328,7 +344,7 @@ class CameraLabeler:
         top = training_patches(traj, None, top_rows=c.camera_negative_top_rows)[1]
         if c.camera_negatives == "lidar":
             top[:] = False
-        given = (top | side_negatives(traj, k)) & ~pos  # in neg already, whatever the lidar says
+        given = (top | side) & ~pos  # in neg already, whatever the lidar says
         by_lidar = neg & ~given
         kept = by_lidar
         if c.camera_negative_corridor > 0:

@@ -26,3 +26,10 @@ min_trajectory_length: 30.0
 # a specified range of 120 m (farther returns dropped).
 scan_min_z: -3.0
 scan_max_range: 120.0
+# Karlsruhe's streets are wider than the trajectory's 3 widths of camera side negatives: the
+# parking lane beyond the oncoming lane lies 5-8 m left of the trajectory, and in the houses'
+# shade while the driven lane is in the sun.  There the side negatives taught the camera the
+# lane as background and the mean with the lidar kept about half of it; sparing the patches
+# the lidar label (with the gradient cue) calls road at 0.8 or more makes it road
+# (tests/test_kitti_raw.py; docs/camera-tuning.md "Side negatives where the lidar says road").
+camera_side_negatives_lidar_below: 0.8
