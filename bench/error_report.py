@@ -1,9 +1,11 @@
 """Where a label goes wrong: errors by distance beside the trajectory, and the road it never reaches (issue 12).
 
     python -m bench.error_report SEQ_DIR [SEQ_DIR ...] [--params FILE] [--threads 2] [--json FILE]
+        [--components camera,height,gradient] [--no-crf]
 
 Each sequence (native layout, with ground truth) is labelled with its configuration (the
-defaults, or ``--params``), and per frame:
+defaults, or ``--params``) and cues (all three and the CRF, the autolabel; ``--components
+camera --no-crf`` is the ablation's C row), and per frame:
 
 * **Road the trajectory's carriageway does not reach.** The ground truth's connected components
   (8-connected) that touch the trajectory region (the image polygon of method steps 1-3) are
@@ -121,7 +123,11 @@ def main(argv=None) -> int:
     p.add_argument("--params", default=None, help="a labeler parameter file (YAML), as roadtrace autolabel --params")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", default=None, help="write the per-frame counts here")
+    p.add_argument("--components", default="camera,height,gradient",
+                   help="the cues of the label (an ablation row: camera alone is the C row)")
+    p.add_argument("--no-crf", action="store_true", help="threshold the fused label at 0.5 (the rows without CRF)")
     a = p.parse_args(argv)
+    from roadtrace.core.components import parse_components
     from roadtrace.core.errors import RoadtraceError
     from roadtrace.labeler.config import ConfigError, read_params
 
@@ -129,6 +135,11 @@ def main(argv=None) -> int:
         overrides = read_params(a.params) if a.params else None
     except (ConfigError, FileNotFoundError) as e:
         print(f"--params: {e}", file=sys.stderr)
+        return 2
+    try:
+        components = parse_components(a.components, field="--components")
+    except ConfigError as e:
+        print(f"{e}", file=sys.stderr)
         return 2
     import torch
 
@@ -143,7 +154,7 @@ def main(argv=None) -> int:
         except (RoadtraceError, LayoutError, OSError) as e:
             print(f"{d}: {e}", file=sys.stderr)
             return 2
-        al = Autolabeler(seq.config)
+        al = Autolabeler(seq.config, components=components, crf=not a.no_crf)
         frames = []
         for i in range(len(seq)):
             fr = seq[i]

@@ -94,3 +94,32 @@ def test_a_sequence_without_ground_truth_is_refused(tmp_path, capsys):
     assert not (tmp_path / "e.json").exists()
     assert error_report.main([str(tmp_path / "nowhere")]) == 2
     assert "nowhere" in capsys.readouterr().err
+
+
+def test_an_ablation_row_is_reported_as_the_ablation_labels_it(tmp_path, capsys):
+    """--components camera --no-crf is the C row (the camera alone, thresholded at 0.5): its
+    counts are that labeler's, frame by frame, and not the full label's; a bad component name
+    is refused with exit 2."""
+    from bench.generalization import synthesize
+    from roadtrace.core.metrics import confusion
+    from roadtrace.labeler.layouts import open_sequence
+    from roadtrace.labeler.pipeline import Autolabeler
+
+    d = synthesize(tmp_path / "c", "countryside", 2, 3, 204, 68)
+    js = tmp_path / "c.json"
+    assert error_report.main([str(d), "--components", "camera", "--no-crf", "--threads", "2",
+                              "--json", str(js)]) == 0
+    got = [f["all"] for f in json.loads(js.read_text())["frames"]["c"]]
+    seq = open_sequence(str(d))
+    al = Autolabeler(seq.config, components=("camera",), crf=False)
+    want = []
+    for i in range(len(seq)):
+        c = confusion(al.label(seq[i]).mask, seq[i].gt_mask)
+        want.append([c.tp, c.fp, c.fn])
+    assert got == want
+    full = tmp_path / "f.json"
+    assert error_report.main([str(d), "--threads", "2", "--json", str(full)]) == 0
+    assert got != [f["all"] for f in json.loads(full.read_text())["frames"]["c"]]
+    capsys.readouterr()
+    assert error_report.main([str(d), "--components", "camera,sonar"]) == 2
+    assert "--components" in capsys.readouterr().err
