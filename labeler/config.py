@@ -185,7 +185,8 @@ class LabelerConfig:
     # "mean" (paper) | "confidence" (the lidar weighs |2 l - 1| against the camera's 0.5) |
     # "camera-confidence" (the camera weighs 2 |2 l_cam - 1| + 0.1 against the lidar's
     # fusion_lidar_weight; measured, not a default: above the mean on every synthetic protocol
-    # seed, but on the real KITTI drive it removes the shaded parking lane, 6.2 % of the mask:
+    # seed, but on the real KITTI drive it removes the shaded parking lane: 6.2 % of the mask with
+    # every side patch a camera negative, 2.9 % with the KITTI params' camera_side_negatives_lidar_below:
     # docs/camera-tuning.md "Where the camera is sure", "On the real drive")
     fusion_mode: str = "mean"
     # The lidar label's weight where both are known: against the camera's 1 in "mean" (1 is the
