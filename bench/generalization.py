@@ -133,6 +133,10 @@ CANDIDATES = {
     # negatives where the lidar says road")
     "side-spare0.5": dict(camera_side_negatives_lidar_below=0.5),
     "side-spare0.8": dict(camera_side_negatives_lidar_below=0.8),
+    # the backbone's input shade-normalised over a Gaussian of 0.05 / 0.1 image widths
+    # (docs/camera-tuning.md "Shade-normalised camera input")
+    "shade0.05": dict(features_shade_sigma=0.05),
+    "shade0.1": dict(features_shade_sigma=0.1),
 }
 PAIRINGS = (("C+H", "H"), ("C+G", "G"), ("C+H+G", "H+G"), ("C+H+G+CRF", "H+G+CRF"))
 
@@ -196,7 +200,7 @@ def main(argv=None) -> int:
     import torch
 
     from roadtrace.labeler.ablation import ROWS, run_ablation
-    from roadtrace.labeler.camera.label import CameraLabeler
+    from roadtrace.labeler.camera.label import CameraLabeler, backbone_key
     from roadtrace.labeler.layouts import open_sequence
 
     torch.set_num_threads(a.threads)
@@ -216,7 +220,7 @@ def main(argv=None) -> int:
         return 2
     t0 = time.time()
     counts: dict = {}  # cand -> family -> "tune"/"report" -> row -> [tp, fp, fn]
-    backbone = None
+    backbones: dict = {}  # one per backbone configuration: a candidate may change the backbone's input
     for fam in fams:
         for split, seeds in (("tune", tune), ("report", report)):
             for seed in seeds:
@@ -225,9 +229,10 @@ def main(argv=None) -> int:
                 seq = open_sequence(d)
                 for cand in cands:
                     cfg = seq.config.replace(**CANDIDATES[cand])
-                    if backbone is None:
-                        backbone = CameraLabeler(None, cfg).backbone
-                    res = run_ablation(seq, cfg, backbone=backbone, progress=False)
+                    key = backbone_key(cfg)
+                    if key not in backbones:
+                        backbones[key] = CameraLabeler(None, cfg).backbone
+                    res = run_ablation(seq, cfg, backbone=backbones[key], progress=False)
                     add(counts.setdefault(cand, {}).setdefault(fam, {}).setdefault(split, {}), res["rows"])
                 print(f"[{time.time() - t0:6.0f} s] {fam} seed {seed} ({split}) done", file=sys.stderr, flush=True)
     rows = [r.label for r in ROWS]

@@ -77,6 +77,11 @@ class LabelerConfig:
     features_layers: tuple[str, ...] = ("stage3", "stage4", "stage5")
     features_stride: int = 8
     features_normalization: str = "tf"
+    # Shade normalisation of the backbone's input (None: off, the method): each pixel's colour
+    # is scaled by the image's mean luminance over its neighbourhood's (a Gaussian of this many
+    # image widths), so a lane in a building's shade looks more like the same asphalt in the
+    # sun (docs/camera-tuning.md "Shade-normalised camera input").  Every backbone.
+    features_shade_sigma: float | None = None
     # "discriminant" (default): per-frame ridge regression, trajectory + confident lidar road
     # vs confident lidar background + top rows (labeler.camera.discriminant);
     # "prototype" (paper): cosine to the mean trajectory feature; "kmeans" | "knn".
@@ -306,6 +311,8 @@ def _validate(cfg: LabelerConfig) -> None:
     if cfg.camera_height_positives is not None and not -1 <= cfg.camera_height_positives <= 1:
         raise ConfigError("camera_height_positives: must be in [-1, 1] (the trajectory model scores "
                           f"about +1 on the trajectory, -1 on the negatives) or null, got {cfg.camera_height_positives}")
+    if cfg.features_shade_sigma is not None and not 0 < cfg.features_shade_sigma <= 1:
+        raise ConfigError(f"features_shade_sigma: must be in (0, 1] (image widths) or null, got {cfg.features_shade_sigma}")
     below = cfg.camera_side_negatives_lidar_below
     if below is not None and not 0 < below <= 1:
         raise ConfigError(f"camera_side_negatives_lidar_below: must be in (0, 1] or null, got {below}")

@@ -85,3 +85,25 @@ def test_candidates_keep_their_figures_when_the_defaults_move():
         cfg = base.replace(**CANDIDATES[name])
         assert cfg.camera_side_negatives == (2.0 if name == "side2" else 0.0), name
         assert cfg.camera_positive_filter == ("appearance" if name == "filter-m05" else "none"), name
+
+
+def test_a_candidate_that_changes_the_backbone_gets_its_own(tmp_path):
+    """The protocol shares one backbone between candidates only where their backbone
+    configuration is the same: a shade-normalised candidate is labelled with its own input (it
+    once silently reused the first candidate's backbone and printed the default's figures)."""
+    from bench import generalization
+    from bench.generalization import CANDIDATES
+    from roadtrace.labeler.camera.label import backbone_key
+    from roadtrace.labeler.config import LabelerConfig
+
+    base = LabelerConfig()
+    assert backbone_key(base) == backbone_key(base.replace(**CANDIDATES["camera-confidence"]))
+    assert backbone_key(base) != backbone_key(base.replace(**CANDIDATES["shade0.1"]))
+    out = tmp_path / "g"
+    assert generalization.main(["--out", str(out), "--families", "countryside", "--frames", "1",
+                                "--width", "204", "--height", "68", "--candidates", "default,shade0.1",
+                                "--all-candidates", "--threads", "1"]) == 0
+    import json
+
+    counts = json.loads((out / "generalization.json").read_text())["counts"]
+    assert counts["default"]["countryside"]["report"]["C"] != counts["shade0.1"]["countryside"]["report"]["C"]

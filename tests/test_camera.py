@@ -1101,3 +1101,44 @@ def test_side_negatives_spare_where_the_lidar_says_road():
     for bad in (0.0, 1.5, -0.2):
         with pytest.raises(ConfigError, match=r"camera_side_negatives_lidar_below: must be in \(0, 1\] or null"):
             LabelerConfig(camera_side_negatives_lidar_below=bad)
+
+
+def test_shade_normalisation_evens_out_shade_and_keeps_edges():
+    """features_shade_sigma: a flat grey surface half in shade (0.3 of the sun's brightness)
+    comes out within 15 % across the shade line, a thin dark stripe in the sun stays dark
+    against its neighbours, a uniform image is unchanged, and bad values are refused."""
+    import torch
+
+    from roadtrace.labeler.camera.registry import BackboneError, shade_normalize
+
+    x = torch.full((1, 3, 80, 240), 0.6)
+    x[..., :120] *= 0.3  # the left half in shade
+    x[..., 40:42, 180:220] = 0.1  # a thin dark stripe in the sun
+    y = shade_normalize(x, 0.1)
+    sun, shade = float(y[0, 0, 10:30, 200:230].mean()), float(y[0, 0, 10:30, 10:40].mean())
+    assert float(x[0, 0, 10:30, 200:230].mean()) / float(x[0, 0, 10:30, 10:40].mean()) == pytest.approx(1 / 0.3)
+    assert abs(sun / shade - 1) < 0.15
+    assert float(y[0, 0, 40:42, 190:210].mean()) < 0.5 * float(y[0, 0, 50:60, 190:210].mean())
+    flat = torch.full((1, 3, 40, 80), 0.4)
+    torch.testing.assert_close(shade_normalize(flat, 0.05), flat)
+    assert float(y.min()) >= 0.0 and float(y.max()) <= 1.0
+    for bad in (0.0, 1.5):
+        with pytest.raises(ConfigError, match=r"features_shade_sigma: must be in \(0, 1\]"):
+            LabelerConfig(features_shade_sigma=bad)
+    from roadtrace.labeler.camera.registry import Backbone
+
+    class Toy(Backbone):
+        name, patch_size, dim = "toy", 8, 1
+
+        def input_size(self, h, w):
+            return h, w
+
+        def _forward(self, x):
+            return x[:, :1, ::8, ::8]
+
+    with pytest.raises(BackboneError, match="features_shade_sigma"):
+        Toy(shade_sigma=2.0)
+    img = (np.full((1, 16, 32, 3), 150, np.uint8))
+    img[:, :, :16] = 45  # shaded half
+    plain, even = Toy(device="cpu").features(img), Toy(device="cpu", shade_sigma=0.2).features(img)
+    assert abs(even[0, 0, 0, 0] - even[0, 0, -1, 0]) < abs(plain[0, 0, 0, 0] - plain[0, 0, -1, 0])

@@ -152,6 +152,8 @@ def _abort(fn, *a, **kw):
     (lambda r: r.params.update({"crf_iterations": -3}), grpc.StatusCode.INVALID_ARGUMENT, "params.crf_iterations"),
     (lambda r: r.params.update({"features_checkpoint": "/etc/passwd"}), grpc.StatusCode.INVALID_ARGUMENT,
      "params.features_checkpoint: set by the server"),
+    (lambda r: r.params.update({"features_shade_sigma": 0.1}), grpc.StatusCode.INVALID_ARGUMENT,
+     "params.features_shade_sigma: set by the server"),
     (lambda r: r.frames.extend([r.frames[0]] * 8), grpc.StatusCode.RESOURCE_EXHAUSTED, "frames: 9 frames"),
 ])
 def test_call_level_errors(fake, mutate, code, field):
@@ -314,3 +316,15 @@ def test_accumulation_gets_the_frames_after_each_frame_in_batches_and_streams(fa
     with pytest.raises(grpc.RpcError) as err:  # a stream cannot be asked to hold back without bound
         c.label_batch(frames[:2], params={"accumulate_frames": 1000})
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "accumulate_frames" in err.value.details()
+
+
+def test_every_backbone_setting_is_the_servers():
+    """A worker loads its backbone once: every labeler field that configures it (features*) is
+    refused per call, so a call cannot ask for an input the loaded backbone ignores."""
+    from dataclasses import fields
+
+    from roadtrace.labeler.config import LabelerConfig
+    from roadtrace.service.config import SERVER_KEYS
+
+    assert {f.name for f in fields(LabelerConfig) if f.name.startswith("features")} == set(SERVER_KEYS)
+

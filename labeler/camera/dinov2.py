@@ -165,7 +165,7 @@ class DinoV2Backbone(Backbone):
 
     def __init__(self, checkpoint: str | Path | None = None, device: str = "auto",
                  input_size=DEFAULT_INPUT_SIZE, batch_size: int = 4,
-                 num_heads: int | None = None, dtype: str = "float32"):
+                 num_heads: int | None = None, dtype: str = "float32", shade_sigma: float | None = None):
         import torch
         from timm.layers import resample_abs_pos_embed
         from timm.models.vision_transformer import VisionTransformer
@@ -177,7 +177,7 @@ class DinoV2Backbone(Backbone):
             )
         if dtype not in _DTYPES:
             raise BackboneError(f"dtype: must be one of {sorted(set(_DTYPES))}, got {dtype!r}")
-        super().__init__(device=device, batch_size=batch_size)
+        super().__init__(device=device, batch_size=batch_size, shade_sigma=shade_sigma)
         path = Path(checkpoint)
         sd, self.checkpoint_format = to_timm_state_dict(load_state_dict_file(path), path)
         arch = infer_architecture(sd, path, num_heads)

@@ -116,6 +116,7 @@ class EfficientNetLite0Backbone(Backbone):
         batch_size: int = 4,
         normalize_layers: bool = True,
         normalization: str = "tf",
+        shade_sigma: float | None = None,
     ):
         from efficientnet_lite_pytorch import EfficientNet
 
@@ -130,7 +131,7 @@ class EfficientNetLite0Backbone(Backbone):
             raise BackboneError(f"input_scale: must be in (0, 4], got {input_scale!r}")
         self.input_scale = float(input_scale)
         self.normalize_layers = bool(normalize_layers)
-        super().__init__(device=device, batch_size=batch_size)
+        super().__init__(device=device, batch_size=batch_size, shade_sigma=shade_sigma)
 
         path = default_checkpoint() if checkpoint is None else Path(checkpoint)
         state = load_state_dict_file(path)

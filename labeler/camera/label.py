@@ -152,10 +152,19 @@ class CameraLabel:
 
 def backbone_options(config) -> dict:
     """Constructor arguments a config gives its backbone beyond name/checkpoint/device/batch."""
+    shade = {} if config.features_shade_sigma is None else {"shade_sigma": config.features_shade_sigma}
     if config.features == "efficientnet-lite0":
         return {"layers": tuple(config.features_layers), "stride": int(config.features_stride),
-                "normalization": config.features_normalization}
-    return {}
+                "normalization": config.features_normalization, **shade}
+    return shade
+
+
+def backbone_key(config) -> tuple:
+    """What a config's backbone depends on: two configs with the same key can share one
+    (``create_backbone`` gives the same features for both)."""
+    c = config
+    return (c.features, c.features_checkpoint, c.features_device, c.features_batch_size,
+            tuple(sorted(backbone_options(c).items())))
 
 
 class CameraLabeler:

@@ -122,6 +122,32 @@ def load_state_dict_file(path: str | Path) -> dict:
     return obj
 
 
+def shade_normalize(x, sigma: float, max_gain: float = 4.0):
+    """(B, 3, H, W) float in [0, 1] -> the same with each pixel's colour scaled by its image's
+    mean luminance over a Gaussian of ``sigma`` image widths around it (gain clipped to
+    [1 / ``max_gain``, ``max_gain``]), clipped to [0, 1]: shade and sun even out at scales above
+    sigma, edges and textures below it stay.  The blur runs on an 8x smaller grid."""
+    import torch
+    import torch.nn.functional as F
+
+    H, W = x.shape[-2:]
+    y = 0.299 * x[:, 0:1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:3]
+    h, w = max(1, H // 8), max(1, W // 8)
+    small = F.interpolate(y, size=(h, w), mode="area")
+    s = max(sigma * w, 0.5)
+    r = int(3 * s + 0.5)
+    t = torch.arange(-r, r + 1, dtype=x.dtype, device=x.device)
+    k = torch.exp(-0.5 * (t / s) ** 2)
+    k = k / k.sum()
+    blur = F.pad(small, (r, r, 0, 0), mode="replicate")
+    blur = F.conv2d(blur, k.view(1, 1, 1, -1))
+    blur = F.pad(blur, (0, 0, r, r), mode="replicate")
+    blur = F.conv2d(blur, k.view(1, 1, -1, 1))
+    local = F.interpolate(blur, size=(H, W), mode="bilinear", align_corners=False)
+    gain = (y.mean(dim=(2, 3), keepdim=True) / local.clamp_min(1e-4)).clamp(1 / max_gain, max_gain)
+    return (x * gain).clamp_(0.0, 1.0)
+
+
 class Backbone(abc.ABC):
     """A frozen feature extractor: uint8 RGB images in, a float32 patch-grid out.
 
@@ -137,13 +163,16 @@ class Backbone(abc.ABC):
     mean: tuple[float, float, float] = IMAGENET_MEAN
     std: tuple[float, float, float] = IMAGENET_STD
 
-    def __init__(self, device: str = "auto", batch_size: int = 4):
+    def __init__(self, device: str = "auto", batch_size: int = 4, shade_sigma: float | None = None):
         import torch
 
         if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
             raise BackboneError(f"features_batch_size: must be an integer >= 1, got {batch_size!r}")
+        if shade_sigma is not None and not 0 < shade_sigma <= 1:
+            raise BackboneError(f"features_shade_sigma: must be in (0, 1] or null, got {shade_sigma!r}")
         self.device = resolve_device(device)
         self.batch_size = batch_size
+        self.shade_sigma = shade_sigma
         self._mean = torch.tensor(self.mean, dtype=torch.float32).view(1, 3, 1, 1)
         self._std = torch.tensor(self.std, dtype=torch.float32).view(1, 3, 1, 1)
 
@@ -182,6 +211,8 @@ class Backbone(abc.ABC):
                 x, size=(hi, wi), mode="bilinear", align_corners=False,
                 antialias=(hi < H or wi < W),
             )
+        if self.shade_sigma is not None:
+            x = shade_normalize(x, self.shade_sigma)
         return (x - self._mean.to(x.device)) / self._std.to(x.device)
 
     def features(self, images) -> np.ndarray:
