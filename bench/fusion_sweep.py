@@ -140,15 +140,16 @@ def drift_counts(first: np.ndarray, mask: np.ndarray) -> list[int]:
 
 
 def diff_overlay(image: np.ndarray, first: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """``image`` (RGB) with the road both masks share tinted cyan, the pixels ``mask`` removes
-    from ``first`` red and those it adds green."""
+    """``image`` (RGB) with the road both masks share tinted cyan (``labeler.overlays.blend``),
+    the pixels ``mask`` removes from ``first`` red and those it adds green."""
+    from roadtrace.labeler.overlays import blend
+
     first, mask = first.astype(bool), mask.astype(bool)
-    out = image.astype(np.float32).copy()
-    both = first & mask
-    out[both] = 0.6 * out[both] + 0.4 * np.array([0, 255, 255], np.float32)
+    image = np.ascontiguousarray(image, np.uint8)
+    out = np.where((first & mask)[..., None], blend(image, np.full_like(image, (0, 255, 255)), 0.4), image)
     out[first & ~mask] = (255, 0, 0)
     out[mask & ~first] = (0, 255, 0)
-    return out.astype(np.uint8)
+    return out
 
 
 def sweep_sequence(seq_dir: Path, cached: Path, names: list[str], calibration: bool = False,
@@ -157,8 +158,9 @@ def sweep_sequence(seq_dir: Path, cached: Path, names: list[str], calibration: b
     fp, fn]; None for a sequence without ground truth), ``drift`` (per variant the per-frame
     ``drift_counts`` against the first variant's mask) and, with ``calibration``,
     ``calibration``: (2, bins, bins) ground-truth road pixels and all pixels per (l_lidar bin,
-    l_cam bin) where both labels are known (None without ground truth), and ``removed``: per
-    variant, (bins, bins) counts of the known pixels it removes from the first's mask.  A
+    l_cam bin) where both labels are known (None without ground truth), and ``removed`` (None
+    with ground truth): per variant, (bins, bins) counts of the known pixels it removes from the
+    first's mask.  A
     sequence whose frames have ground truth on some frames only is refused."""
     from roadtrace.core.metrics import confusion
     from roadtrace.labeler.crf import binary_label
@@ -180,11 +182,15 @@ def sweep_sequence(seq_dir: Path, cached: Path, names: list[str], calibration: b
     counts = {n: [] for n in names} if gt else None
     drift = {n: [] for n in names}
     calib = np.zeros(2 * bins * bins, np.int64) if calibration and gt else None
-    removed = {n: np.zeros(bins * bins, np.int64) for n in names} if calibration else None
+    # without ground truth: which cue bins each variant's removed pixels come from
+    removed = {n: np.zeros(bins * bins, np.int64) for n in names} if calibration and not gt else None
+    if overlays is not None:
+        import cv2
     for i, f in enumerate(frames):
         ll, lc = lidar[i], camera[i]
-        known = np.isfinite(ll) & np.isfinite(lc)
-        cell = label_bins(ll, lc, bins)
+        if calibration:  # the bins only where they are counted
+            known = np.isfinite(ll) & np.isfinite(lc)
+            cell = label_bins(ll, lc, bins)
         first = None
         for n, cfg in cfgs.items():
             soft = fuse_lidar_camera(ll, lc, unknown=0.0, mode=cfg.fusion_mode,
@@ -195,19 +201,16 @@ def sweep_sequence(seq_dir: Path, cached: Path, names: list[str], calibration: b
             if gt:
                 c = confusion(mask, f.gt_mask)
                 counts[n].append([c.tp, c.fp, c.fn])
-            if calibration:
-                gone = known & first & ~mask
-                removed[n] += np.bincount(cell[gone], minlength=bins * bins)
+            if removed is not None:
+                removed[n] += np.bincount(cell[known & first & ~mask], minlength=bins * bins)
             if overlays is not None and n != names[0]:
-                import cv2
-
                 d = overlays / n
                 d.mkdir(parents=True, exist_ok=True)
                 png = cv2.imencode(".png", cv2.cvtColor(diff_overlay(f.image, first, mask), cv2.COLOR_RGB2BGR))[1]
                 (d / f"{seq_dir.name}_{f.name}.png").write_bytes(png.tobytes())
-        if calibration and gt:
-            k = known
-            calib += np.bincount(cell[k] + bins * bins * f.gt_mask[k].astype(np.int64), minlength=2 * bins * bins)
+        if calib is not None:
+            calib += np.bincount(cell[known] + bins * bins * f.gt_mask[known].astype(np.int64),
+                                 minlength=2 * bins * bins)
     if calib is not None:  # [road, all]: the second half counted road pixels only
         road = calib[bins * bins:]
         calib = np.stack([road, road + calib[:bins * bins]]).reshape(2, bins, bins)

@@ -15,7 +15,6 @@ says whether that was road (``bench.fusion_sweep --overlays`` for fusion variant
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
