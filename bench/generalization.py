@@ -158,9 +158,10 @@ def sequence_dir(data: Path, family: str, seed: int, frames: int, width: int, he
 
 
 def synthesize(d: Path, family: str, seed: int, frames: int, width: int, height: int,
-               lidar=None, camera=None) -> Path:
-    """Write (once) ``family``/``seed`` into ``d``; ``lidar``/``camera`` (LidarModel,
-    CameraModel; default the synthesizer's: VLP-32C, the 1224x400 camera scaled to the size)."""
+               lidar=None, camera=None, gnss=None) -> Path:
+    """Write (once) ``family``/``seed`` into ``d``; ``lidar``/``camera``/``gnss`` (LidarModel,
+    CameraModel, GnssModel; default the synthesizer's: VLP-32C, the 1224x400 camera scaled to
+    the size, RTK-grade poses)."""
     if (d / "sequence.json").exists():
         return d
     from roadtrace.datasets.synthetic import Synthesizer
@@ -168,7 +169,7 @@ def synthesize(d: Path, family: str, seed: int, frames: int, width: int, height:
 
     tmp = d.with_name(d.name + ".part")
     syn = Synthesizer(frames=frames, seed=seed, width=width, height=height, config=family_config(family),
-                      lidar=lidar, camera=camera)
+                      lidar=lidar, camera=camera, gnss=gnss)
     syn.write(tmp, name=f"{family}-{seed}")
     tmp.rename(d)
     return d

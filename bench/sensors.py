@@ -5,8 +5,13 @@ view, mounting heights and image sizes.
         [--families countryside,suburb] [--seeds 2] [--frames 4] [--threads 2]
 
 Each setup (``SETUPS``) is a set of ``sensor_models`` arguments (what ``roadtrace synth
---lidar --lidar-height --fov --camera-z --width --height`` takes); the first, ``vlp32c``, is
-the generalization protocol's sensor (VLP-32C at 2.1 m, 87-degree camera at 1224x400).  For
+--lidar --lidar-height --fov --camera-z --width --height`` takes) and of ``GnssModel``'s (the
+recorded poses' errors: ``--gnss-position-noise --gnss-heading-noise --gnss-heading-bias``);
+the first, ``vlp32c``, is the generalization protocol's sensor (VLP-32C at 2.1 m, 87-degree
+camera at 1224x400, RTK-grade poses).  ``DEFAULT_SETUPS`` are the sensor and camera setups;
+the ``GNSS_SETUPS`` (worse poses, the same scans and images) run when named; a ``-fixed``
+setup labels each sequence with the ``gnss_heading_offset`` that ``roadtrace info`` estimates
+for it (``labeler.trajectory.heading_check``).  For
 every setup it synthesizes each (family, seed) sequence once (cached under ``--data``), runs
 every Table-1 row with the *default* configuration (nothing is tuned here: the seeds default
 to the protocol's report seed) and prints, per setup,
@@ -42,8 +47,20 @@ SETUPS = {
     "397x120": dict(width=397, height=120),  # KITTI raw's copy in this repository
     "612x200": dict(width=612, height=200),
     "1920x1200": dict(width=1920, height=1200),
+    # the poses' errors (GnssModel; the protocol's: 3 cm, 0.15 degree, no bias)
+    "gnss-0.3m": dict(gnss=dict(position_noise=0.3)),  # a float / DGPS-grade fix, 2 s correlation
+    "gnss-1m": dict(gnss=dict(position_noise=1.0)),  # a single-frequency fix, 2 s correlation
+    "heading-0.5": dict(gnss=dict(heading_noise=0.5)),  # a single-antenna INS's azimuth
+    "heading-bias1": dict(gnss=dict(heading_bias=1.0)),  # a 1-degree INS misalignment
+    "heading-bias+2": dict(gnss=dict(heading_bias=2.0)),
+    "heading-bias-2": dict(gnss=dict(heading_bias=-2.0)),  # about a true-north azimuth read as grid here
+    # the same poses, labelled with the gnss_heading_offset `roadtrace info` estimates per sequence
+    "heading-bias+2-fixed": dict(gnss=dict(heading_bias=2.0), fix_heading=True),
+    "heading-bias-2-fixed": dict(gnss=dict(heading_bias=-2.0), fix_heading=True),
 }
-DEFAULT_SETUPS = tuple(SETUPS)
+GNSS_SETUPS = ("gnss-0.3m", "gnss-1m", "heading-0.5", "heading-bias1", "heading-bias+2", "heading-bias-2",
+               "heading-bias+2-fixed", "heading-bias-2-fixed")
+DEFAULT_SETUPS = tuple(s for s in SETUPS if s not in GNSS_SETUPS)
 SUMMARY_ROWS = ("C", "H", "G", "H+G", "C+H", "C+G", "C+H+G", "H+G+CRF", "C+H+G+CRF")
 
 
@@ -51,17 +68,31 @@ def setup_arguments(name: str) -> dict:
     """The full ``sensor_models`` keyword arguments of setup ``name`` (defaults filled in)."""
     if name not in SETUPS:
         raise KeyError(f"setup: unknown {name!r} (known: {', '.join(SETUPS)})")
+    kw = {k: v for k, v in SETUPS[name].items() if k not in ("gnss", "fix_heading")}
     return dict(dict(lidar="vlp32c", lidar_height=None, fov=None, camera_z=-0.3, width=1224, height=400),
-                **SETUPS[name])
+                **kw)
+
+
+def gnss_arguments(name: str) -> dict:
+    """The full ``GnssModel`` keyword arguments of setup ``name`` (defaults filled in)."""
+    import dataclasses
+
+    from roadtrace.datasets.synthetic import GnssModel
+
+    if name not in SETUPS:
+        raise KeyError(f"setup: unknown {name!r} (known: {', '.join(SETUPS)})")
+    return dataclasses.asdict(GnssModel(**SETUPS[name].get("gnss", {})))
 
 
 def synthesize(d: Path, family: str, seed: int, frames: int, setup: str) -> Path:
     """Write (once) the sequence of ``family``/``seed`` seen by ``setup``'s sensors into ``d``."""
+    from roadtrace.datasets.synthetic import GnssModel
     from roadtrace.datasets.synthetic.scene import sensor_models
 
     kw = setup_arguments(setup)
     lidar, camera = sensor_models(**kw)
-    return generalization.synthesize(d, family, seed, frames, kw["width"], kw["height"], lidar, camera)
+    return generalization.synthesize(d, family, seed, frames, kw["width"], kw["height"], lidar, camera,
+                                     GnssModel(**gnss_arguments(setup)))
 
 
 def summarize(per_family: dict, frames: dict) -> dict:
@@ -83,12 +114,13 @@ def summarize(per_family: dict, frames: dict) -> dict:
 
 def format_summary(summaries: dict) -> str:
     fams = list(next(iter(summaries.values()))["family"])
-    head = (f"{'setup':<11}" + "".join(f"{r:>10}" for r in SUMMARY_ROWS)
+    w = max(11, max(len(n) for n in summaries) + 1)
+    head = (f"{'setup':<{w}}" + "".join(f"{r:>10}" for r in SUMMARY_ROWS)
             + "".join(f"{f[:10]:>11}" for f in fams) + f"{'silent':>8}{'worst':>7}  camera adds")
     lines = [head]
     for name, s in summaries.items():
         adds = [k for k, v in s["pairings"].items() if not v > 0]
-        lines.append(f"{name:<11}" + "".join(f"{100 * s['iou'][r]:10.1f}" for r in SUMMARY_ROWS)
+        lines.append(f"{name:<{w}}" + "".join(f"{100 * s['iou'][r]:10.1f}" for r in SUMMARY_ROWS)
                      + "".join(f"{100 * s['family'][f]:11.1f}" for f in fams)
                      + f"{s['silent']:>4}/{s['frames']:<3}{100 * s['worst']:7.1f}  "
                      + ("in every pairing" if not adds else "not in " + ", ".join(adds)))
@@ -121,13 +153,14 @@ def main(argv=None) -> int:
     from roadtrace.labeler.ablation import run_ablation
     from roadtrace.labeler.camera.label import CameraLabeler
     from roadtrace.labeler.layouts import open_sequence
+    from roadtrace.labeler.trajectory import heading_check
 
     torch.set_num_threads(a.threads)
     out = Path(a.out)
     data = Path(a.data) if a.data else out / "data"
     data.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    counts, per_frame, summaries = {}, {}, {}
+    counts, per_frame, summaries, offsets = {}, {}, {}, {}
     backbone = None
     for setup in setups:
         fam_counts, frames = {}, {}
@@ -136,6 +169,10 @@ def main(argv=None) -> int:
                 d = synthesize(data / f"{fam}-s{seed}-{setup}-f{a.frames}", fam, seed, a.frames, setup)
                 seq = open_sequence(d)
                 cfg = seq.config  # the defaults (and the wheel points the sequence records)
+                if SETUPS[setup].get("fix_heading"):  # what `roadtrace info` tells the user to set
+                    h = heading_check(seq[0].poses, 0.0)
+                    cfg = cfg.replace(gnss_heading_offset=h["median_deg"])
+                    offsets.setdefault(setup, {})[d.name] = h["median_deg"]
                 if backbone is None:
                     backbone = CameraLabeler(None, cfg).backbone
                 res = run_ablation(seq, cfg, backbone=backbone, progress=False)
@@ -151,8 +188,8 @@ def main(argv=None) -> int:
     print(text)
     atomic.write_json(out / "sensors.json", {
         "families": fams, "seeds": seeds, "frames": a.frames,
-        "setups": {s: setup_arguments(s) for s in setups}, "counts": counts, "per_frame": per_frame,
-        "summary": summaries, "seconds": time.time() - t0})
+        "setups": {s: dict(setup_arguments(s), gnss=gnss_arguments(s)) for s in setups}, "counts": counts, "per_frame": per_frame,
+        "summary": summaries, "gnss_heading_offset": offsets, "seconds": time.time() - t0})
     atomic.write_text(out / "sensors.txt", text + "\n")
     return 0
 

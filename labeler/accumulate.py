@@ -78,7 +78,7 @@ def scan_label(frame, traj, point_label: np.ndarray, max_gap: float = 2.0) -> Sc
     with ``frame.scan.points``, NaN unknown).  Its ring ladder is made here once, in its own
     azimuth order (seen from a frame behind, a forward arc keeps that order), without the
     triangles whose shortest edge exceeds ``max_gap`` m (a hole in the scan)."""
-    pose = np.array([frame.poses.lat[0], frame.poses.lon[0], frame.poses.azimuth[0]], float)
+    pose = np.asarray(traj.pose, float)  # step 1's: gnss_heading_offset applied
     if traj.empty:
         return ScanLabel(np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 3)), pose,
                          np.zeros((0, 3), np.int64))
@@ -344,7 +344,7 @@ def accumulate_frame(frame, traj, own_pixel: np.ndarray | None, future: list[Sca
         raise ValueError(f"accumulate_fusion: must be 'unknown' or 'confidence', got {cfg.accumulate_fusion!r}")
     shape = (frame.height, frame.width)
     K, ext, g2l = frame.calib.K, frame.calib.extrinsics, frame.calib.gnss2lidar
-    pose_t = np.array([frame.poses.lat[0], frame.poses.lon[0], frame.poses.azimuth[0]], float)
+    pose_t = np.asarray(traj.pose, float)  # step 1's: gnss_heading_offset applied
     # frame t's scan as the occluder, its planar range
     sel = np.flatnonzero(traj.fov)
     occluder = Occluder(traj.uv[sel], np.hypot(frame.scan.points[sel, 0], frame.scan.points[sel, 1]),

@@ -30,6 +30,12 @@ class LabelerConfig:
     # with the future path there is (never extrapolated) down to this length, and skipped,
     # with the reason in the manifest, below it.  0: label whatever remains.
     min_trajectory_length: float = 0.0
+    # Degrees subtracted from every GNSS/INS azimuth before step 1 (and the accumulated labels'
+    # relative poses): an INS misaligned with the vehicle, or a gnss2lidar whose yaw is off,
+    # rotates the whole future path about the vehicle (2 degrees: 3.5 m sideways at 100 m).
+    # `roadtrace info` estimates it from the recording (the azimuth against the course over
+    # ground).  0: the azimuth as recorded (the method).
+    gnss_heading_offset: float = 0.0
     # --- 2. field of view ------------------------------------------------------------------
     lidar_fov: float = 90.0  # degrees, |atan2(y, x)| < lidar_fov / 2 kept
     # --- 3. centre point per ring ----------------------------------------------------------
@@ -339,6 +345,8 @@ def _validate(cfg: LabelerConfig) -> None:
         raise ConfigError(f"fusion_lidar_weight: weighs the lidar in fusion_mode 'mean' or "
                           f"'camera-confidence' only; with "
                           f"fusion_mode {cfg.fusion_mode!r} it must stay 1, got {cfg.fusion_lidar_weight}")
+    if not abs(cfg.gnss_heading_offset) <= 10:
+        raise ConfigError(f"gnss_heading_offset: must lie in [-10, 10] degrees, got {cfg.gnss_heading_offset}")
     if cfg.lidar_fov > 360:
         raise ConfigError(f"lidar_fov: must be <= 360 degrees, got {cfg.lidar_fov}")
     if cfg.crop_end is not None and cfg.crop_end <= cfg.crop_start:

@@ -37,7 +37,7 @@ from roadtrace.core.components import COMPONENTS, parse_components  # noqa: F401
 
 from .config import LabelerConfig
 from .layouts import open_sequence
-from .trajectory import future_path_length
+from .trajectory import future_path_length, heading_check
 
 SUBDIRS = ("labels", "soft", "overlays")
 
@@ -186,6 +186,18 @@ def _run_chunk(spec: RunSpec, out: str, indices: list[int], threads: int | None)
     return _label_indices(_WORKER["labeler"], seq, Path(out), indices)
 
 
+def _heading(seq, config) -> dict | None:
+    """``heading_check`` of frame 0's poses (the drive from there on); None when there is no
+    frame or frame 0 does not load (its own error is reported when it is labelled)."""
+    if not len(seq):
+        return None
+    try:
+        poses = seq[0].poses
+    except Exception:  # noqa: BLE001 - a check, never a reason to refuse the run
+        return None
+    return heading_check(poses, config.gnss_heading_offset)
+
+
 def start_run(spec: RunSpec, out: Path, overwrite: bool = False, seq=None):
     """Open the sequence (unless ``seq`` is it, already open), check and write the manifest;
     returns (seq, manifest, todo indices).
@@ -205,7 +217,8 @@ def start_run(spec: RunSpec, out: Path, overwrite: bool = False, seq=None):
     manifest = dict(key, features=config.features, versions=versions(), status="running",
                     frames=[n for n in seq.frame_names if frame_complete(out, n)],
                     started=time.strftime("%Y-%m-%dT%H:%M:%S%z"), source_checks=seq.checks,
-                    frame_info=_old_frame_info(out, overwrite), skipped={})
+                    frame_info=_old_frame_info(out, overwrite), skipped={},
+                    heading=_heading(seq, config))
     atomic.write_json(out / "manifest.json", manifest)
     todo = [i for i, n in enumerate(seq.frame_names) if not frame_complete(out, n)]
     return seq, manifest, todo
@@ -236,6 +249,9 @@ def autolabel_sequence(
     """Label every frame of ``spec.source`` into ``out_dir``; returns a summary."""
     out = Path(out_dir)
     seq, manifest, todo = start_run(spec, out, overwrite)
+    hint = (manifest.get("heading") or {}).get("hint")
+    if hint and progress:
+        print(f"roadtrace autolabel: warning: {hint}", file=sys.stderr)
     skipped = len(seq) - len(todo)
     stats: list[dict] = []
     bar = _progress(len(seq), skipped, progress)

@@ -33,6 +33,8 @@ __all__ = [
     "finite_mask",
     "future_poses_lidar",
     "future_path_length",
+    "heading_offsets",
+    "heading_check",
     "fov_mask",
     "ring_bounds",
     "nearest_pose",
@@ -115,6 +117,67 @@ def future_poses_lidar(
     heading = np.deg2rad(az[0] - az)
     heading = (heading + np.pi) % _TWO_PI - np.pi
     return np.stack([xl, yl], axis=1), heading
+
+
+def heading_offsets(lat: np.ndarray, lon: np.ndarray, azimuth_deg: np.ndarray,
+                    window: float = 10.0) -> np.ndarray:
+    """The azimuth's offset from the course over ground, one estimate per pose sample (degrees;
+    what ``gnss_heading_offset`` corrects).
+
+    From sample i the path runs on ``window`` metres to sample j (the first with s_j - s_i >=
+    window).  A vehicle that does not crab leaves along its heading, so the chord i -> j points
+    along the mean of the azimuth over the arc (exactly so on a circular arc, whose chord
+    bisects its heading change): the offset is that arc-length mean (trapezoids of the
+    unwrapped azimuth) minus the chord's direction.  A constant misalignment of the INS
+    gives that constant; position noise of sigma m scatters the estimates by about
+    sigma / window radians, so use their median over a drive.  Samples with fewer than
+    ``window`` metres of path after them (and a stopped vehicle's) give none: the result has
+    one value per sample i that has a j."""
+    lat, lon, az = (np.asarray(a, dtype=np.float64).reshape(-1) for a in (lat, lon, azimuth_deg))
+    if not (lat.shape == lon.shape == az.shape):
+        raise FrameError(f"poses: lat/lon/azimuth lengths differ ({len(lat)}, {len(lon)}, {len(az)})")
+    if not window > 0:
+        raise ValueError(f"window: must be > 0 m, got {window}")
+    if lat.size < 2:
+        return np.zeros(0)
+    e, n = latlon_to_utm(lat, lon)
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(e), np.diff(n)))])
+    j = np.searchsorted(s, s + window)  # first sample at least `window` on
+    i = np.flatnonzero(j < len(s))
+    j = j[i]
+    if not len(i):
+        return np.zeros(0)
+    a = np.rad2deg(np.unwrap(np.deg2rad(az)))
+    area = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * np.diff(s))])
+    mean_az = (area[j] - area[i]) / (s[j] - s[i])
+    chord = np.rad2deg(np.arctan2(e[j] - e[i], n[j] - n[i]))
+    return (mean_az - chord + 180.0) % 360.0 - 180.0
+
+
+HEADING_WINDOW = 10.0  # m of path per course-over-ground estimate
+HEADING_HINT = 0.5  # degrees of residual offset worth a hint ...
+HEADING_SHARP = 1.5  # ... when the estimates' interquartile range is below this (degrees)
+
+
+def heading_check(poses, configured: float = 0.0, window: float = HEADING_WINDOW) -> dict | None:
+    """The recorded azimuth against the course over ground (:func:`heading_offsets`) over a
+    drive's ``poses`` (a PoseStream): the estimates' median and interquartile range in
+    degrees, the residual after ``configured`` (the config's gnss_heading_offset) and a
+    ``hint`` (None unless the residual exceeds ``HEADING_HINT`` with an IQR below
+    ``HEADING_SHARP``: a misalignment, not position noise).  None with fewer than 10
+    estimates (a stop, a short stream)."""
+    o = heading_offsets(poses.lat, poses.lon, poses.azimuth, window)
+    if len(o) < 10:
+        return None
+    q1, med, q3 = (float(x) for x in np.percentile(o, [25, 50, 75]))
+    residual = med - float(configured)
+    hint = None
+    if abs(residual) > HEADING_HINT and q3 - q1 < HEADING_SHARP:
+        hint = (f"unless the vehicle crabs, the INS or gnss2lidar's yaw is off by {residual:+.2f} deg: "
+                f"set gnss_heading_offset: {med:.2f} in a --params file")
+    return {"window_m": window, "estimates": int(len(o)), "median_deg": round(med, 3),
+            "iqr_deg": round(q3 - q1, 3), "configured_deg": float(configured),
+            "residual_deg": round(residual, 3), "hint": hint}
 
 
 def future_path_length(lat: np.ndarray, lon: np.ndarray, trajectory_length: float) -> float:
@@ -438,6 +501,7 @@ class Trajectory:
     """Steps 1-6 of one frame.  Per-point arrays are aligned with ``frame.scan.points``;
     per-ring arrays ``ring`` .. ``right_index`` hold the kept rings, near to far."""
 
+    pose: np.ndarray  # (3,) the frame's lat, lon (deg), azimuth (deg, gnss_heading_offset applied)
     poses_xy: np.ndarray  # (M, 2) future poses, lidar frame
     poses_heading: np.ndarray  # (M,) radians, CCW from lidar +x
     ring: np.ndarray  # (R,) int kept ring indices, near -> far
@@ -495,9 +559,9 @@ def fit_trajectory(
     n, n_rings = len(scan.points), scan.n_rings
     shape = (frame.height, frame.width)
 
+    azimuth = frame.poses.azimuth - cfg.gnss_heading_offset
     poses_xy, poses_heading = future_poses_lidar(
-        frame.poses.lat, frame.poses.lon, frame.poses.azimuth, calib.gnss2lidar,
-        cfg.trajectory_length,
+        frame.poses.lat, frame.poses.lon, azimuth, calib.gnss2lidar, cfg.trajectory_length,
     )
     sw.lap("1 poses")
 
@@ -574,7 +638,10 @@ def fit_trajectory(
         mask = np.zeros(shape, dtype=bool)
     sw.lap("6 mask")
 
+    pose = (np.array([frame.poses.lat[0], frame.poses.lon[0], azimuth[0]], float) if len(azimuth)
+            else np.full(3, np.nan))
     return Trajectory(
+        pose=pose,
         poses_xy=poses_xy,
         poses_heading=poses_heading,
         ring=kept.astype(np.int64),

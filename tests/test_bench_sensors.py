@@ -8,17 +8,29 @@ import math
 import numpy as np
 import pytest
 
-from bench.sensors import SETUPS, SUMMARY_ROWS, setup_arguments, summarize, synthesize
+from bench.sensors import (DEFAULT_SETUPS, GNSS_SETUPS, SETUPS, SUMMARY_ROWS, gnss_arguments, setup_arguments,
+                           summarize, synthesize)
 
 
 def test_every_setup_is_the_baseline_but_for_what_it_names():
     base = setup_arguments("vlp32c")
     assert base == dict(lidar="vlp32c", lidar_height=None, fov=None, camera_z=-0.3, width=1224, height=400)
+    gbase = gnss_arguments("vlp32c")
+    assert gbase == dict(position_noise=0.03, heading_noise=0.15, heading_bias=0.0, position_tau=2.0,
+                         heading_tau=3.0)
     for name, over in SETUPS.items():
-        got = setup_arguments(name)
-        assert {k for k in got if got[k] != base[k]} == set(over), name
+        got, gnss = setup_arguments(name), gnss_arguments(name)
+        assert {k for k in got if got[k] != base[k]} == set(over) - {"gnss", "fix_heading"}, name
+        assert {k for k in gnss if gnss[k] != gbase[k]} == set(over.get("gnss", {})), name
+        # the GNSS setups change the poses only (and a -fixed one the heading offset labelled
+        # with), and run only when named
+        assert (name in GNSS_SETUPS) == ("gnss" in over and set(over) <= {"gnss", "fix_heading"}) \
+            == (name not in DEFAULT_SETUPS), name
+        assert over.get("fix_heading", False) == name.endswith("-fixed"), name
     with pytest.raises(KeyError, match="setup: unknown 'vlp8'"):
         setup_arguments("vlp8")
+    with pytest.raises(KeyError, match="setup: unknown 'vlp8'"):
+        gnss_arguments("vlp8")
 
 
 def test_sensor_models_are_the_synth_cli_sensors_and_reject_bad_values():

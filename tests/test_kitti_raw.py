@@ -273,6 +273,18 @@ def test_label_of_frame0_keeps_the_shaded_parking_lane(seq, labels):
     assert region(labels[0].camera, PARKING_LANE[0]).mean() > region(before.camera, PARKING_LANE[0]).mean() + 0.2
 
 
+def test_the_azimuth_agrees_with_the_course_over_ground(seq):
+    """The reader turns OXTS's true-north yaw into a UTM grid azimuth (the meridian convergence
+    is 0.43 degrees here): on the real drive the azimuth then reads within 0.2 degrees of the
+    course over ground (labeler.trajectory.heading_check; 0.07), where a convergence applied
+    with the wrong sign or twice would read about -0.36 or +0.50."""
+    from roadtrace.labeler.trajectory import heading_check
+
+    h = heading_check(seq[0].poses)
+    assert h["estimates"] > 80 and h["iqr_deg"] < 0.5
+    assert abs(h["median_deg"]) < 0.2 and h["hint"] is None
+
+
 def test_future_path_length_and_minimum(seq):
     cfg = seq.config
     lengths = [future_path_length(seq[i].poses.lat, seq[i].poses.lon, 1e9) for i in range(2)]

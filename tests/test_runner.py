@@ -45,11 +45,27 @@ def test_outputs_and_manifest(first_run, small_suburb):
     assert m["status"] == "complete" and m["frames"] == seq.frame_names
     assert m["params"]["height_label_std"] == 0.1 and m["components"] == ["camera", "height", "gradient"]
     assert m["source"]["path"] == str(small_suburb) and "numpy" in m["versions"]
+    # the azimuth checked against the course over ground: the synthetic INS is aligned
+    assert abs(m["heading"]["median_deg"]) < 0.5 and m["heading"]["hint"] is None
     # the labels are road labels: compare with ground truth
     from roadtrace.labeler.metrics import total_confusion
 
     c = total_confusion((_labels(out)[f.name] > 0, f.gt_mask) for f in seq)
     assert c.scores()["iou"] > 0.6
+
+
+def test_manifest_hints_at_a_heading_offset_that_the_drive_does_not_show(small_suburb, tmp_path):
+    """A gnss_heading_offset the recording contradicts (3 degrees set, about 0 measured) is
+    named in the manifest with the value to set."""
+    from roadtrace.labeler.runner import start_run
+
+    spec = RunSpec(source=str(small_suburb), seq=None, overrides={"gnss_heading_offset": 3.0})
+    seq, manifest, todo = start_run(spec, tmp_path / "run")
+    h = json.loads((tmp_path / "run" / "manifest.json").read_text())["heading"]
+    assert h == manifest["heading"] and h["configured_deg"] == 3.0
+    assert h["residual_deg"] == pytest.approx(h["median_deg"] - 3.0, abs=1e-3) and h["residual_deg"] < -2.5
+    assert f"set gnss_heading_offset: {h['median_deg']:.2f}" in h["hint"]
+    assert len(todo) == len(seq)
 
 
 def test_resume_relabels_only_missing_frames_identically(first_run, tmp_path):

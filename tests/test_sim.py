@@ -431,3 +431,87 @@ def test_cli_writes_a_sequence(tmp_path, capsys):
     assert len(seq) == 1 and seq[0].image.shape == (52, 160, 3) and seq[0].gt_mask.any()
     assert main(["synth", str(tmp_path / "bad"), "--frames", "0", "--quiet"]) == 2
     assert "frames" in capsys.readouterr().err
+
+
+def test_gnss_model_changes_only_the_recorded_poses_by_its_errors(tmp_path, capsys):
+    """GnssModel (roadtrace synth --gnss-*): the recorded stream's errors have the asked sizes
+    (east/north std, azimuth bias and std against the true antenna and heading), while the
+    scene, scan, image and ground truth are those of the default stream; bad values are
+    refused by name."""
+    from roadtrace.cli import main
+    from roadtrace.datasets.synthetic import GnssModel
+    from roadtrace.labeler.layouts import open_sequence
+
+    cfg = SceneConfig.for_scene("countryside", two_lane=False)
+    base = Synthesizer("countryside", frames=30, seed=21, width=160, height=52, config=cfg,
+                       lidar=FAST_LIDAR)
+    assert base.gnss_model == GnssModel()  # the stream every earlier sequence was made with
+    noisy = Synthesizer("countryside", frames=30, seed=21, width=160, height=52, config=cfg,
+                        lidar=FAST_LIDAR, gnss=GnssModel(position_noise=0.5, heading_noise=0.6,
+                                                         heading_bias=1.5))
+
+    def errors(syn):
+        E, N = latlon_to_utm(syn.poses.lat, syn.poses.lon)
+        true_en = syn.drive.antenna[:, :2] + np.array(syn.drive.origin_en)
+        yaw = np.arctan2(syn.drive.R_wl[:, 1, 0], syn.drive.R_wl[:, 0, 0])
+        az = (syn.poses.azimuth - (90.0 - np.degrees(yaw)) + 180.0) % 360.0 - 180.0
+        return E - true_en[:, 0], N - true_en[:, 1], az
+
+    e0, n0, a0 = errors(base)
+    e1, n1, a1 = errors(noisy)
+    # the same random streams, scaled: the errors are the default's times 0.5 / 0.03 (up to the
+    # projection round trip's constant millimetres) ...
+    for a, b in ((e0, e1), (n0, n1)):
+        slope, icpt = np.polyfit(a, b, 1)
+        assert slope == pytest.approx(0.5 / 0.03, rel=1e-3)
+        assert np.abs(b - (slope * a + icpt)).max() < 1e-3
+    # ... and the azimuth's the default's times 0.6 / 0.15 plus the bias
+    np.testing.assert_allclose(a1, a0 * (0.6 / 0.15) + 1.5, atol=1e-6)
+    # over a 425 m drive (some 15 correlation times of the 2 s noise) the size is near the asked
+    assert 0.25 < np.std(np.concatenate([e1, n1])) < 0.8
+    # nothing but the poses moved
+    assert np.array_equal(base.drive.lidar_pos, noisy.drive.lidar_pos)
+    f0, f1 = base.render(3), noisy.render(3)
+    assert np.array_equal(f0.image, f1.image) and np.array_equal(f0.gt_mask, f1.gt_mask)
+    assert np.array_equal(f0.scan.points, f1.scan.points) and f0.pose_id == f1.pose_id
+    for bad, match in ((dict(position_noise=-0.1), r"gnss position_noise: must lie in \[0, 5\]"),
+                       (dict(heading_bias=30.0), r"gnss heading_bias: must lie in \[-10, 10\]"),
+                       (dict(heading_tau=0.0), "gnss heading_tau: must be > 0 s"),
+                       (dict(heading_noise=float("nan")), "gnss heading_noise: must be a finite number")):
+        with pytest.raises(ValueError, match=match):
+            GnssModel(**bad)
+    # the CLI: the flags reach the recorded poses; a bad value is exit 2 naming it
+    out = tmp_path / "biased"
+    assert main(["synth", str(out), "--frames", "1", "--seed", "21", "--width", "160", "--height", "52",
+                 "--gnss-heading-bias", "2.5", "--quiet"]) == 0
+    ref = Synthesizer("countryside", frames=1, seed=21, width=160, height=52)
+    seq = open_sequence(out)
+    got = (seq[0].poses.azimuth - ref.poses.azimuth[ref.drive.frame_ids[0]:] + 180.0) % 360.0 - 180.0
+    np.testing.assert_allclose(got, 2.5, atol=1e-6)
+    # roadtrace info reads the bias off the recording (the azimuth against the course over
+    # ground) and says what to set; with it set, the residual is gone and so is the hint
+    from roadtrace.labeler.layouts.cli import report
+    from roadtrace.labeler.trajectory import heading_offsets
+
+    h = report(seq, 0)["heading"]
+    assert h["iqr_deg"] < 1.0
+    # the same noise streams without the bias read their own noise's mean (+0.36 here), the
+    # recording with it 2.5 more; without any noise the estimate is within 0.2 of 0
+    k = int(ref.drive.frame_ids[0])
+    base_med = float(np.median(heading_offsets(ref.poses.lat[k:], ref.poses.lon[k:], ref.poses.azimuth[k:])))
+    assert h["median_deg"] == pytest.approx(base_med + 2.5, abs=2e-3) and abs(base_med) < 0.5
+    clean = Synthesizer("countryside", frames=1, seed=21, width=160, height=52,
+                        gnss=GnssModel(position_noise=0.0, heading_noise=0.0)).poses
+    assert np.abs(heading_offsets(clean.lat[k:], clean.lon[k:], clean.azimuth[k:])).max() < 0.25
+    capsys.readouterr()
+    assert main(["info", str(out), "--frames", "0"]) == 0
+    said = capsys.readouterr().out
+    assert f"set gnss_heading_offset: {h['median_deg']:.2f}" in said
+    params = tmp_path / "p.yaml"
+    params.write_text(f"gnss_heading_offset: {h['median_deg']}\n")
+    assert main(["info", str(out), "--frames", "0", "--params", str(params)]) == 0
+    said = capsys.readouterr().out
+    assert f"gnss_heading_offset is {h['median_deg']:g}" in said and "hint" not in said
+    assert main(["synth", str(tmp_path / "bad"), "--frames", "1", "--gnss-position-noise", "-1",
+                 "--quiet"]) == 2
+    assert "gnss position_noise" in capsys.readouterr().err

@@ -13,6 +13,7 @@ from roadtrace.labeler.trajectory import (
     fit_trajectory,
     fov_mask,
     future_poses_lidar,
+    heading_offsets,
     occluded_rings,
     polygon_mask,
     ring_centres,
@@ -50,6 +51,52 @@ def test_future_poses_round_trip_positions_and_headings():
     assert got_xy.shape == (121, 2)
     np.testing.assert_allclose(got_xy, xy, atol=2e-3)
     np.testing.assert_allclose(got_h, heading, atol=1e-9)  # heading_k = a0 - a_k
+
+
+def test_heading_offsets_are_zero_on_an_arc_and_the_bias_of_a_biased_azimuth():
+    """The azimuth against the course over ground: on a circular arc the chord leaves at the
+    arc's mean heading (not the start's: 3.6 degrees apart over 10 m at R = 80 m), also
+    across north (a0 359 degrees); a constant azimuth bias is returned as is."""
+    s = np.linspace(0, 60, 241)
+    R = 80.0
+    xy = np.stack([R * np.sin(s / R), R * (1 - np.cos(s / R))], 1) + scans.GNSS2LIDAR[:2, 3]
+    for a0 in (200.0, 359.0):
+        ps = scans.poses_at(xy, s / R, a0_deg=a0)
+        o = heading_offsets(ps.lat, ps.lon, ps.azimuth, 10.0)
+        assert abs(len(o) - 201) <= 1  # the samples with 10 m of path after them (s <= 50 m)
+        np.testing.assert_allclose(o, 0.0, atol=0.02)
+        biased = heading_offsets(ps.lat, ps.lon, ps.azimuth + 1.5, 10.0)
+        np.testing.assert_allclose(biased, 1.5, atol=0.02)
+    # a stopped vehicle (no 10 m of path) and a short stream give no estimate
+    assert len(heading_offsets(ps.lat[:30], ps.lon[:30], ps.azimuth[:30], 10.0)) == 0
+    assert len(heading_offsets(ps.lat[:1], ps.lon[:1], ps.azimuth[:1])) == 0
+    with pytest.raises(FrameError, match="lengths differ"):
+        heading_offsets(ps.lat, ps.lon[:-1], ps.azimuth)
+    with pytest.raises(ValueError, match="window: must be > 0"):
+        heading_offsets(ps.lat, ps.lon, ps.azimuth, 0.0)
+
+
+def test_gnss_heading_offset_undoes_a_biased_azimuth(road):
+    """A 2-degree azimuth bias rotates step 1's path (3.5 m sideways at 100 m) and moves the
+    trajectory; gnss_heading_offset 2 gives back the unbiased path, trajectory and pose."""
+    import dataclasses
+
+    frame, traj = road
+    P = frame.poses
+    biased = dataclasses.replace(frame, poses=PoseStream(P.lat, P.lon, P.azimuth + 2.0))
+    off = fit_trajectory(biased, CFG)
+    far = np.hypot(off.poses_xy[:, 0] - traj.poses_xy[:, 0], off.poses_xy[:, 1] - traj.poses_xy[:, 1])
+    assert far.max() > 2.0  # the path 60-100 m ahead is metres off
+    fixed = fit_trajectory(biased, CFG.replace(gnss_heading_offset=2.0))
+    np.testing.assert_allclose(fixed.poses_xy, traj.poses_xy, atol=1e-6)
+    np.testing.assert_allclose(fixed.poses_heading, traj.poses_heading, atol=1e-9)
+    assert np.array_equal(fixed.ring, traj.ring) and np.array_equal(fixed.mask, traj.mask)
+    np.testing.assert_allclose(fixed.pose, [P.lat[0], P.lon[0], P.azimuth[0]], atol=1e-9)
+    assert off.pose[2] == pytest.approx(P.azimuth[0] + 2.0)
+    from roadtrace.labeler.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"gnss_heading_offset: must lie in \[-10, 10\] degrees"):
+        CFG.replace(gnss_heading_offset=12.0)
 
 
 def test_future_poses_stop_at_trajectory_length():

@@ -20,7 +20,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def report(seq, n_check: int) -> dict:
+    from ..trajectory import heading_check
+
     out = {"name": seq.name, "frames": len(seq), "checks": dict(seq.checks), "checked": []}
+    if len(seq):
+        out["heading"] = heading_check(seq[0].poses, seq.config.gnss_heading_offset)
     for i in range(min(n_check, len(seq))):
         f = seq[i]
         pts = f.scan.points
@@ -60,4 +64,11 @@ def run(args) -> int:
             print("  checks: " + ", ".join(f"{k}={v}" for k, v in rep["checks"].items()))
         for c in rep["checked"]:
             print("  " + ", ".join(f"{k}={v}" for k, v in c.items()))
+        h = rep.get("heading")
+        if h is not None:
+            print(f"  heading: the azimuth reads {h['median_deg']:+.2f} deg off the course over ground "
+                  f"(median of {h['estimates']} estimates over {h['window_m']:g} m of path, IQR "
+                  f"{h['iqr_deg']:.2f}); gnss_heading_offset is {h['configured_deg']:g}")
+            if h["hint"]:
+                print(f"  hint: {h['hint']}")
     return 0

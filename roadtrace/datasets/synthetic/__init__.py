@@ -8,12 +8,12 @@ ground truth (docs/sim.md).
 """
 from .camera import CameraModel, CameraView, Look
 from .lidar import VLP32C_ELEVATIONS, LidarModel, LidarReturns
-from .poses import ANTENNA, GNSS2LIDAR, GNSS_RATE, LIDAR_HEIGHT, Drive
+from .poses import ANTENNA, GNSS2LIDAR, GNSS_RATE, LIDAR_HEIGHT, Drive, GnssModel
 from .scene import SimFrame, Synthesizer
 from .world import CLASS_NAMES, SCENES, SceneConfig, World
 
 __all__ = [
     "Synthesizer", "SimFrame", "SceneConfig", "World", "CLASS_NAMES", "SCENES",
     "CameraModel", "CameraView", "Look", "LidarModel", "LidarReturns", "VLP32C_ELEVATIONS",
-    "Drive", "ANTENNA", "GNSS2LIDAR", "GNSS_RATE", "LIDAR_HEIGHT",
+    "Drive", "GnssModel", "ANTENNA", "GNSS2LIDAR", "GNSS_RATE", "LIDAR_HEIGHT",
 ]

@@ -23,6 +23,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="camera horizontal field of view in degrees (default 87, f = 640 px at 1224)")
     parser.add_argument("--camera-z", dest="camera_z", type=float, default=-0.3,
                         help="camera height relative to the lidar, m (default -0.3)")
+    parser.add_argument("--gnss-position-noise", dest="gnss_position_noise", type=float, default=0.03,
+                        help="recorded poses: std of the east and north errors, m, smooth over 2 s "
+                             "(default 0.03, RTK grade); the scene and its ground truth do not change")
+    parser.add_argument("--gnss-heading-noise", dest="gnss_heading_noise", type=float, default=0.15,
+                        help="recorded poses: std of the azimuth error, degrees, smooth over 3 s (default 0.15)")
+    parser.add_argument("--gnss-heading-bias", dest="gnss_heading_bias", type=float, default=0.0,
+                        help="recorded poses: degrees added to every azimuth (an INS misalignment; default 0)")
     parser.add_argument("--frames", type=int, default=20, help="number of frames (default 20)")
     parser.add_argument("--seed", type=int, default=0, help="random seed: same seed, same bytes")
     parser.add_argument("--every", type=float, default=10.0,
@@ -40,6 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from .poses import GnssModel
     from .scene import Synthesizer, sensor_models
     from .world import SceneConfig, family_config
 
@@ -60,8 +68,10 @@ def run(args: argparse.Namespace) -> int:
             cfg = SceneConfig.for_scene(args.scene, **overrides)
         lidar, camera = sensor_models(args.lidar, args.lidar_height, args.fov, args.camera_z,
                                       args.width, args.height)
+        gnss = GnssModel(position_noise=args.gnss_position_noise, heading_noise=args.gnss_heading_noise,
+                         heading_bias=args.gnss_heading_bias)
         syn = Synthesizer(cfg.scene, frames=args.frames, seed=args.seed, every=args.every,
-                          config=cfg, camera=camera, lidar=lidar)
+                          config=cfg, camera=camera, lidar=lidar, gnss=gnss)
     except ValueError as e:
         print(f"synth: {e}", file=sys.stderr)
         return 2

@@ -17,6 +17,7 @@ convergence (about -1.9 degrees at 24.8 E in zone 35).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,6 +66,39 @@ def ar1(rng: np.random.Generator, n: int, sigma: float, tau_samples: float) -> n
     return lfilter([1.0], [1.0, -a], e, zi=[a * x0])[0]
 
 
+@dataclass(frozen=True)
+class GnssModel:
+    """The errors of the recorded GNSS/INS stream (the truth stays the drive's own).
+
+    ``position_noise``: m, standard deviation of the east and north errors, each a smooth
+    AR(1) noise of correlation time ``position_tau`` s; ``heading_noise``: degrees, the
+    azimuth's error, smooth with ``heading_tau`` s; ``heading_bias``: degrees added to every
+    azimuth (an INS's misalignment; a true-north azimuth read as grid north is about -1.9
+    here).  The defaults are the RTK-grade stream every earlier sequence was made with (3 cm,
+    0.15 degree, no bias): other values change only the recorded poses, never the scene,
+    the scans, the images or the ground truth.  A bad value raises ValueError naming it."""
+
+    position_noise: float = 0.03
+    heading_noise: float = 0.15
+    heading_bias: float = 0.0
+    position_tau: float = 2.0
+    heading_tau: float = 3.0
+
+    def __post_init__(self):
+        for name in ("position_noise", "heading_noise", "heading_bias", "position_tau", "heading_tau"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"gnss {name}: must be a finite number, got {v!r}")
+        for name, hi in (("position_noise", 5.0), ("heading_noise", 5.0)):
+            if not 0.0 <= float(getattr(self, name)) <= hi:
+                raise ValueError(f"gnss {name}: must lie in [0, {hi:g}], got {getattr(self, name)}")
+        if not abs(float(self.heading_bias)) <= 10.0:
+            raise ValueError(f"gnss heading_bias: must lie in [-10, 10] degrees, got {self.heading_bias}")
+        for name in ("position_tau", "heading_tau"):
+            if not float(getattr(self, name)) > 0.0:
+                raise ValueError(f"gnss {name}: must be > 0 s, got {getattr(self, name)}")
+
+
 def azimuth_from_yaw(yaw: np.ndarray) -> np.ndarray:
     """Degrees clockwise from (grid) north, from a heading in radians counter-clockwise from east."""
     return np.mod(90.0 - np.rad2deg(yaw), 360.0)
@@ -87,9 +121,11 @@ class Drive:
 
 
 def drive(world: World, frames: int, every: float, seed: int, s_first: float, tail: float = 125.0,
-          lidar_height: float = LIDAR_HEIGHT) -> Drive:
+          lidar_height: float = LIDAR_HEIGHT, gnss: GnssModel | None = None) -> Drive:
     """Drive the ego lane from ``s_first - 20`` to ``tail`` metres past the last frame, the
-    lidar ``lidar_height`` metres above the ground under the vehicle."""
+    lidar ``lidar_height`` metres above the ground under the vehicle, the poses recorded
+    with ``gnss``'s errors (default ``GnssModel()``)."""
+    gnss = GnssModel() if gnss is None else gnss
     streams = Streams(seed, 2)
     rng = streams("main")
     dt = 1.0 / GNSS_RATE
@@ -132,13 +168,14 @@ def drive(world: World, frames: int, every: float, seed: int, s_first: float, ta
     ground = np.column_stack([xy, z_ground])
     lidar = ground + R @ np.array([0.0, 0.0, lidar_height])
     antenna = lidar + R @ ANTENNA
-    # recorded stream: a few cm of smooth position noise, ~0.15 degree of heading noise
+    # recorded stream: smooth position and heading noise (GnssModel; by default a few cm and
+    # ~0.15 degree), the same random streams whatever their size
     e0, n0 = latlon_to_utm(np.array([ORIGIN_LATLON[0]]), np.array([ORIGIN_LATLON[1]]))
     off = rng.uniform(-1500.0, 1500.0, 2)
     oe, on = float(e0[0] + off[0]), float(n0[0] + off[1])
-    ne = ar1(streams("east"), n, 0.03, 2.0 * GNSS_RATE)
-    nn = ar1(streams("north"), n, 0.03, 2.0 * GNSS_RATE)
-    na = ar1(streams("heading"), n, 0.15, 3.0 * GNSS_RATE)
+    ne = ar1(streams("east"), n, gnss.position_noise, gnss.position_tau * GNSS_RATE)
+    nn = ar1(streams("north"), n, gnss.position_noise, gnss.position_tau * GNSS_RATE)
+    na = ar1(streams("heading"), n, gnss.heading_noise, gnss.heading_tau * GNSS_RATE) + gnss.heading_bias
     lat, lon = utm_to_latlon(oe + antenna[:, 0] + ne, on + antenna[:, 1] + nn, *ORIGIN_LATLON)
     az = np.mod(azimuth_from_yaw(yaw) + na, 360.0)
     targets = s_first + every * np.arange(frames)

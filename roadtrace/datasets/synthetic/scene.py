@@ -17,7 +17,7 @@ from roadtrace.labeler.frame import Calibration, Frame, OriginPoints, PoseStream
 from . import props
 from .camera import BASE_W, CameraModel, CameraView, Look, render
 from .lidar import LIDARS, MOUNT_HEIGHTS, LidarModel, LidarReturns, simulate_scan
-from .poses import GNSS2LIDAR, LIDAR_HEIGHT, Drive, drive
+from .poses import GNSS2LIDAR, LIDAR_HEIGHT, Drive, GnssModel, drive
 from .world import SDGrid, SceneConfig, World
 
 S_FIRST = 150.0  # m of road before the first frame (the lidar sees behind too)
@@ -68,6 +68,7 @@ class Synthesizer:
         config: SceneConfig | None = None,
         lidar: LidarModel | None = None,
         camera: CameraModel | None = None,
+        gnss: GnssModel | None = None,
     ):
         if frames < 1:
             raise ValueError(f"frames: must be >= 1, got {frames}")
@@ -79,10 +80,11 @@ class Synthesizer:
         self.every = float(every)
         self.lidar_model = lidar or LidarModel()
         self.camera_model = camera or CameraModel(width=width, height=height)
+        self.gnss_model = gnss or GnssModel()
         length = S_FIRST + (frames - 1) * every + CAMERA_RANGE + 20.0
         self.world = World(self.config, length, self.seed, first_frame_s=S_FIRST)
         self.drive: Drive = drive(self.world, self.n_frames, self.every, self.seed, S_FIRST,
-                                  lidar_height=self.lidar_model.height)
+                                  lidar_height=self.lidar_model.height, gnss=self.gnss_model)
         self.look = Look.draw(np.random.default_rng([self.seed, 4]), self.config.weather)
         cam = self.camera_model
         self.calib = Calibration(cam.K, np.zeros(5), cam.extrinsics, GNSS2LIDAR.copy())
