@@ -158,10 +158,11 @@ def sequence_dir(data: Path, family: str, seed: int, frames: int, width: int, he
 
 
 def synthesize(d: Path, family: str, seed: int, frames: int, width: int, height: int,
-               lidar=None, camera=None, gnss=None) -> Path:
+               lidar=None, camera=None, gnss=None, calibration_error=(0.0, 0.0, 0.0)) -> Path:
     """Write (once) ``family``/``seed`` into ``d``; ``lidar``/``camera``/``gnss`` (LidarModel,
     CameraModel, GnssModel; default the synthesizer's: VLP-32C, the 1224x400 camera scaled to
-    the size, RTK-grade poses)."""
+    the size, RTK-grade poses); ``calibration_error``: degrees the recorded lidar-camera
+    calibration is off (Synthesizer's)."""
     if (d / "sequence.json").exists():
         return d
     from roadtrace.datasets.synthetic import Synthesizer
@@ -169,7 +170,7 @@ def synthesize(d: Path, family: str, seed: int, frames: int, width: int, height:
 
     tmp = d.with_name(d.name + ".part")
     syn = Synthesizer(frames=frames, seed=seed, width=width, height=height, config=family_config(family),
-                      lidar=lidar, camera=camera, gnss=gnss)
+                      lidar=lidar, camera=camera, gnss=gnss, calibration_error=calibration_error)
     syn.write(tmp, name=f"{family}-{seed}")
     tmp.rename(d)
     return d

@@ -11,7 +11,8 @@ the first, ``vlp32c``, is the generalization protocol's sensor (VLP-32C at 2.1 m
 camera at 1224x400, RTK-grade poses).  ``DEFAULT_SETUPS`` are the sensor and camera setups;
 the ``GNSS_SETUPS`` (worse poses, the same scans and images) run when named; a ``-fixed``
 setup labels each sequence with the ``gnss_heading_offset`` that ``roadtrace info`` estimates
-for it (``labeler.trajectory.heading_check``).  For
+for it (``labeler.trajectory.heading_check``); the ``CALIB_SETUPS`` record a lidar-camera
+calibration off the mounting that renders the images (``roadtrace synth --calib-error``).  For
 every setup it synthesizes each (family, seed) sequence once (cached under ``--data``), runs
 every Table-1 row with the *default* configuration (nothing is tuned here: the seeds default
 to the protocol's report seed) and prints, per setup,
@@ -60,7 +61,17 @@ SETUPS = {
 }
 GNSS_SETUPS = ("gnss-0.3m", "gnss-1m", "heading-0.5", "heading-bias1", "heading-bias+2", "heading-bias-2",
                "heading-bias+2-fixed", "heading-bias-2-fixed")
-DEFAULT_SETUPS = tuple(s for s in SETUPS if s not in GNSS_SETUPS)
+# the recorded lidar-camera calibration off the true mounting by (yaw, pitch, roll) degrees
+SETUPS.update({
+    "extr-yaw0.5": dict(calib=(0.5, 0.0, 0.0)),
+    "extr-yaw1": dict(calib=(1.0, 0.0, 0.0)),
+    "extr-pitch0.5": dict(calib=(0.0, 0.5, 0.0)),
+    "extr-pitch1": dict(calib=(0.0, 1.0, 0.0)),
+    "extr-roll1": dict(calib=(0.0, 0.0, 1.0)),
+})
+CALIB_SETUPS = ("extr-yaw0.5", "extr-yaw1", "extr-pitch0.5", "extr-pitch1", "extr-roll1")
+DEFAULT_SETUPS = tuple(s for s in SETUPS if s not in GNSS_SETUPS + CALIB_SETUPS)
+_NOT_SENSOR_MODELS = ("gnss", "fix_heading", "calib")  # setup keys that are not sensor_models arguments
 SUMMARY_ROWS = ("C", "H", "G", "H+G", "C+H", "C+G", "C+H+G", "H+G+CRF", "C+H+G+CRF")
 
 
@@ -68,7 +79,7 @@ def setup_arguments(name: str) -> dict:
     """The full ``sensor_models`` keyword arguments of setup ``name`` (defaults filled in)."""
     if name not in SETUPS:
         raise KeyError(f"setup: unknown {name!r} (known: {', '.join(SETUPS)})")
-    kw = {k: v for k, v in SETUPS[name].items() if k not in ("gnss", "fix_heading")}
+    kw = {k: v for k, v in SETUPS[name].items() if k not in _NOT_SENSOR_MODELS}
     return dict(dict(lidar="vlp32c", lidar_height=None, fov=None, camera_z=-0.3, width=1224, height=400),
                 **kw)
 
@@ -92,7 +103,7 @@ def synthesize(d: Path, family: str, seed: int, frames: int, setup: str) -> Path
     kw = setup_arguments(setup)
     lidar, camera = sensor_models(**kw)
     return generalization.synthesize(d, family, seed, frames, kw["width"], kw["height"], lidar, camera,
-                                     GnssModel(**gnss_arguments(setup)))
+                                     GnssModel(**gnss_arguments(setup)), SETUPS[setup].get("calib", (0.0, 0.0, 0.0)))
 
 
 def summarize(per_family: dict, frames: dict) -> dict:
@@ -188,7 +199,9 @@ def main(argv=None) -> int:
     print(text)
     atomic.write_json(out / "sensors.json", {
         "families": fams, "seeds": seeds, "frames": a.frames,
-        "setups": {s: dict(setup_arguments(s), gnss=gnss_arguments(s)) for s in setups}, "counts": counts, "per_frame": per_frame,
+        "setups": {s: dict(setup_arguments(s), gnss=gnss_arguments(s),
+                           calibration_error=list(SETUPS[s].get("calib", (0.0, 0.0, 0.0)))) for s in setups},
+        "counts": counts, "per_frame": per_frame,
         "summary": summaries, "gnss_heading_offset": offsets, "seconds": time.time() - t0})
     atomic.write_text(out / "sensors.txt", text + "\n")
     return 0

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from bench.sensors import (DEFAULT_SETUPS, GNSS_SETUPS, SETUPS, SUMMARY_ROWS, gnss_arguments, setup_arguments,
-                           summarize, synthesize)
+from bench.sensors import (CALIB_SETUPS, DEFAULT_SETUPS, GNSS_SETUPS, SETUPS, SUMMARY_ROWS, gnss_arguments,
+                           setup_arguments, summarize, synthesize)
 
 
 def test_every_setup_is_the_baseline_but_for_what_it_names():
@@ -20,12 +20,13 @@ def test_every_setup_is_the_baseline_but_for_what_it_names():
                          heading_tau=3.0)
     for name, over in SETUPS.items():
         got, gnss = setup_arguments(name), gnss_arguments(name)
-        assert {k for k in got if got[k] != base[k]} == set(over) - {"gnss", "fix_heading"}, name
+        assert {k for k in got if got[k] != base[k]} == set(over) - {"gnss", "fix_heading", "calib"}, name
         assert {k for k in gnss if gnss[k] != gbase[k]} == set(over.get("gnss", {})), name
         # the GNSS setups change the poses only (and a -fixed one the heading offset labelled
-        # with), and run only when named
-        assert (name in GNSS_SETUPS) == ("gnss" in over and set(over) <= {"gnss", "fix_heading"}) \
-            == (name not in DEFAULT_SETUPS), name
+        # with), the calibration ones the recorded extrinsics only; both run only when named
+        assert (name in GNSS_SETUPS) == ("gnss" in over and set(over) <= {"gnss", "fix_heading"}), name
+        assert (name in CALIB_SETUPS) == (set(over) == {"calib"}), name
+        assert (name in GNSS_SETUPS + CALIB_SETUPS) == (name not in DEFAULT_SETUPS), name
         assert over.get("fix_heading", False) == name.endswith("-fixed"), name
     with pytest.raises(KeyError, match="setup: unknown 'vlp8'"):
         setup_arguments("vlp8")

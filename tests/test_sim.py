@@ -515,3 +515,44 @@ def test_gnss_model_changes_only_the_recorded_poses_by_its_errors(tmp_path, caps
     assert main(["synth", str(tmp_path / "bad"), "--frames", "1", "--gnss-position-noise", "-1",
                  "--quiet"]) == 2
     assert "gnss position_noise" in capsys.readouterr().err
+
+
+def test_calibration_error_changes_only_the_recorded_extrinsics(tmp_path, capsys):
+    """Synthesizer(calibration_error=(yaw, pitch, roll)) / roadtrace synth --calib-error: the
+    images, scans and ground truth are the true camera's, the recorded extrinsics are turned
+    by the error (a 1-degree yaw moves projected points f tan(1 deg) sideways, not up)."""
+    from roadtrace.cli import main
+    from roadtrace.labeler.layouts import open_sequence
+
+    cfg = SceneConfig.for_scene("countryside", two_lane=False)
+    kw = dict(frames=1, seed=23, width=320, height=104, config=cfg, lidar=FAST_LIDAR)
+    base = Synthesizer("countryside", **kw)
+    off = Synthesizer("countryside", calibration_error=(1.0, 0.0, 0.0), **kw)
+    f0, f1 = base.render(0), off.render(0)
+    assert np.array_equal(f0.image, f1.image) and np.array_equal(f0.gt_mask, f1.gt_mask)
+    assert np.array_equal(f0.scan.points, f1.scan.points)
+    R0, R1 = base.calib.extrinsics[:3, :3], off.calib.extrinsics[:3, :3]
+    angle = np.degrees(np.arccos(np.clip((np.trace(R1 @ R0.T) - 1) / 2, -1, 1)))
+    assert angle == pytest.approx(1.0, abs=1e-6)
+    # the camera centre stays: only the rotation is off
+    np.testing.assert_allclose(np.linalg.inv(off.calib.extrinsics)[:3, 3],
+                               np.linalg.inv(base.calib.extrinsics)[:3, 3], atol=1e-9)
+    ahead = f0.scan.points[(f0.scan.points[:, 0] > 10) & (np.abs(f0.scan.points[:, 1]) < 5)]
+    uv0, _ = project_points(ahead, base.calib.K, base.calib.extrinsics)
+    uv1, _ = project_points(ahead, off.calib.K, off.calib.extrinsics)
+    du, dv = np.nanmedian(uv1 - uv0, axis=0)
+    f = base.calib.K[0, 0]
+    assert abs(du) == pytest.approx(f * np.tan(np.radians(1.0)), rel=0.05) and abs(dv) < 0.1 * abs(du)
+    for bad in ((6.0, 0.0, 0.0), (0.0, float("nan"), 0.0), (1.0, 2.0)):
+        with pytest.raises(ValueError, match="calibration_error"):
+            Synthesizer("countryside", calibration_error=bad, **kw)
+    # the CLI writes the turned extrinsics; a malformed value is exit 2 naming it
+    out = tmp_path / "off"
+    assert main(["synth", str(out), "--frames", "1", "--seed", "23", "--width", "320", "--height", "104",
+                 "--calib-error", "0,1,0", "--quiet"]) == 0
+    rec = open_sequence(out)[0].calib.extrinsics
+    ref = Synthesizer("countryside", frames=1, seed=23, width=320, height=104, calibration_error=(0, 1, 0))
+    np.testing.assert_allclose(rec, ref.calib.extrinsics, atol=1e-9)
+    assert not np.allclose(rec, base.calib.extrinsics)
+    assert main(["synth", str(tmp_path / "bad"), "--frames", "1", "--calib-error", "1,x,0", "--quiet"]) == 2
+    assert "calibration_error" in capsys.readouterr().err

@@ -42,6 +42,29 @@ def sensor_models(lidar: str = "vlp32c", lidar_height: float | None = None, fov:
                       height=MOUNT_HEIGHTS[lidar] if lidar_height is None else float(lidar_height)), camera
 
 
+def calibration_errors(err) -> tuple[float, float, float]:
+    """``calibration_error`` checked: (yaw, pitch, roll) degrees, each finite and within 5."""
+    try:
+        vals = tuple(float(x) for x in err)
+    except (TypeError, ValueError):
+        raise ValueError(f"calibration_error: expected (yaw, pitch, roll) degrees, got {err!r}") from None
+    if len(vals) != 3 or not all(math.isfinite(v) and abs(v) <= 5.0 for v in vals):
+        raise ValueError(f"calibration_error: expected 3 finite angles within 5 degrees, got {err!r}")
+    return vals
+
+
+def recorded_camera(camera: CameraModel, error: tuple[float, float, float]) -> CameraModel:
+    """The camera mounting a recording states: ``camera`` turned by ``error`` (yaw left, pitch
+    down, roll; degrees) about its own centre.  The images are rendered with ``camera``; the
+    labeler reads this one's extrinsics (a lidar-camera calibration that is off)."""
+    if not any(error):
+        return camera
+    import dataclasses
+
+    dy, dp, dr = error
+    return dataclasses.replace(camera, yaw=camera.yaw + dy, pitch=camera.pitch + dp, roll=camera.roll + dr)
+
+
 @dataclass
 class SimFrame:
     name: str
@@ -69,6 +92,7 @@ class Synthesizer:
         lidar: LidarModel | None = None,
         camera: CameraModel | None = None,
         gnss: GnssModel | None = None,
+        calibration_error: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ):
         if frames < 1:
             raise ValueError(f"frames: must be >= 1, got {frames}")
@@ -87,7 +111,9 @@ class Synthesizer:
                                   lidar_height=self.lidar_model.height, gnss=self.gnss_model)
         self.look = Look.draw(np.random.default_rng([self.seed, 4]), self.config.weather)
         cam = self.camera_model
-        self.calib = Calibration(cam.K, np.zeros(5), cam.extrinsics, GNSS2LIDAR.copy())
+        self.calibration_error = calibration_errors(calibration_error)
+        self.calib = Calibration(cam.K, np.zeros(5), recorded_camera(cam, self.calibration_error).extrinsics,
+                                 GNSS2LIDAR.copy())
 
     # ------------------------------------------------------------------
     @property
@@ -162,7 +188,7 @@ class Synthesizer:
         rng = np.random.default_rng([self.seed, 3, i])
         T = self.sensor_pose(i)
         R_wl, L = T[:3, :3], T[:3, 3]
-        ext = self.calib.extrinsics
+        ext = self.camera_model.extrinsics  # the true mounting (self.calib: what is recorded)
         R_wc = R_wl @ ext[:3, :3].T
         C = L + R_wl @ np.asarray(self.camera_model.position)
         yaw = float(np.arctan2(R_wl[1, 0], R_wl[0, 0]))
