@@ -35,7 +35,9 @@ from pathlib import Path
 from bench import generalization
 from bench.generalization import PAIRINGS, add, iou
 
-# sensor_models arguments per setup; the first is the baseline (the protocol's sensors)
+# per setup: sensor_models arguments, and "gnss" (GnssModel arguments), "fix_heading" (label
+# with the estimated gnss_heading_offset), "calib" (Synthesizer's calibration_error); the first
+# is the baseline (the protocol's sensors)
 SETUPS = {
     "vlp32c": {},
     "vlp16": dict(lidar="vlp16"),  # 16 beams 2 degrees apart: few rings on the road
@@ -58,17 +60,15 @@ SETUPS = {
     # the same poses, labelled with the gnss_heading_offset `roadtrace info` estimates per sequence
     "heading-bias+2-fixed": dict(gnss=dict(heading_bias=2.0), fix_heading=True),
     "heading-bias-2-fixed": dict(gnss=dict(heading_bias=-2.0), fix_heading=True),
-}
-GNSS_SETUPS = ("gnss-0.3m", "gnss-1m", "heading-0.5", "heading-bias1", "heading-bias+2", "heading-bias-2",
-               "heading-bias+2-fixed", "heading-bias-2-fixed")
-# the recorded lidar-camera calibration off the true mounting by (yaw, pitch, roll) degrees
-SETUPS.update({
+    # the recorded lidar-camera calibration off the true mounting by (yaw, pitch, roll) degrees
     "extr-yaw0.5": dict(calib=(0.5, 0.0, 0.0)),
     "extr-yaw1": dict(calib=(1.0, 0.0, 0.0)),
     "extr-pitch0.5": dict(calib=(0.0, 0.5, 0.0)),
     "extr-pitch1": dict(calib=(0.0, 1.0, 0.0)),
     "extr-roll1": dict(calib=(0.0, 0.0, 1.0)),
-})
+}
+GNSS_SETUPS = ("gnss-0.3m", "gnss-1m", "heading-0.5", "heading-bias1", "heading-bias+2", "heading-bias-2",
+               "heading-bias+2-fixed", "heading-bias-2-fixed")
 CALIB_SETUPS = ("extr-yaw0.5", "extr-yaw1", "extr-pitch0.5", "extr-pitch1", "extr-roll1")
 DEFAULT_SETUPS = tuple(s for s in SETUPS if s not in GNSS_SETUPS + CALIB_SETUPS)
 _NOT_SENSOR_MODELS = ("gnss", "fix_heading", "calib")  # setup keys that are not sensor_models arguments
