@@ -57,6 +57,8 @@ SETUPS = {
     "heading-bias1": dict(gnss=dict(heading_bias=1.0)),  # a 1-degree INS misalignment
     "heading-bias+2": dict(gnss=dict(heading_bias=2.0)),
     "heading-bias-2": dict(gnss=dict(heading_bias=-2.0)),  # about a true-north azimuth read as grid here
+    "latency-0.1": dict(gnss=dict(latency=0.1)),  # the stream 100 ms behind the sensors
+    "latency-0.3": dict(gnss=dict(latency=0.3)),
     # the same poses, labelled with the gnss_heading_offset `roadtrace info` estimates per sequence
     "heading-bias+2-fixed": dict(gnss=dict(heading_bias=2.0), fix_heading=True),
     "heading-bias-2-fixed": dict(gnss=dict(heading_bias=-2.0), fix_heading=True),
@@ -68,7 +70,7 @@ SETUPS = {
     "extr-roll1": dict(calib=(0.0, 0.0, 1.0)),
 }
 GNSS_SETUPS = ("gnss-0.3m", "gnss-1m", "heading-0.5", "heading-bias1", "heading-bias+2", "heading-bias-2",
-               "heading-bias+2-fixed", "heading-bias-2-fixed")
+               "latency-0.1", "latency-0.3", "heading-bias+2-fixed", "heading-bias-2-fixed")
 CALIB_SETUPS = ("extr-yaw0.5", "extr-yaw1", "extr-pitch0.5", "extr-pitch1", "extr-roll1")
 DEFAULT_SETUPS = tuple(s for s in SETUPS if s not in GNSS_SETUPS + CALIB_SETUPS)
 _NOT_SENSOR_MODELS = ("gnss", "fix_heading", "calib")  # setup keys that are not sensor_models arguments

@@ -17,7 +17,7 @@ def test_every_setup_is_the_baseline_but_for_what_it_names():
     assert base == dict(lidar="vlp32c", lidar_height=None, fov=None, camera_z=-0.3, width=1224, height=400)
     gbase = gnss_arguments("vlp32c")
     assert gbase == dict(position_noise=0.03, heading_noise=0.15, heading_bias=0.0, position_tau=2.0,
-                         heading_tau=3.0)
+                         heading_tau=3.0, latency=0.0)
     for name, over in SETUPS.items():
         got, gnss = setup_arguments(name), gnss_arguments(name)
         assert {k for k in got if got[k] != base[k]} == set(over) - {"gnss", "fix_heading", "calib"}, name

@@ -556,3 +556,28 @@ def test_calibration_error_changes_only_the_recorded_extrinsics(tmp_path, capsys
     assert not np.allclose(rec, base.calib.extrinsics)
     assert main(["synth", str(tmp_path / "bad"), "--frames", "1", "--calib-error", "1,x,0", "--quiet"]) == 2
     assert "calibration_error" in capsys.readouterr().err
+
+
+def test_gnss_latency_reports_the_truth_of_an_earlier_time():
+    """GnssModel(latency=L): sample k of the recorded stream holds the antenna position and
+    heading of time t_k - L (without noise: exactly, up to the projection round trip)."""
+    from roadtrace.datasets.synthetic import GnssModel
+
+    cfg = SceneConfig.for_scene("countryside", two_lane=False)
+    kw = dict(frames=2, seed=24, width=160, height=52, config=cfg, lidar=FAST_LIDAR)
+    quiet = dict(position_noise=0.0, heading_noise=0.0)
+    now = Synthesizer("countryside", gnss=GnssModel(**quiet), **kw)
+    late = Synthesizer("countryside", gnss=GnssModel(latency=0.2, **quiet), **kw)
+    d = now.drive
+    assert np.array_equal(d.antenna, late.drive.antenna) and np.array_equal(d.frame_ids, late.drive.frame_ids)
+    E, N = latlon_to_utm(late.poses.lat, late.poses.lon)
+    k = np.arange(10, len(d.t))  # samples whose t - 0.2 s lies inside the drive
+    want_e = np.interp(d.t[k] - 0.2, d.t, d.antenna[:, 0]) + d.origin_en[0]
+    want_n = np.interp(d.t[k] - 0.2, d.t, d.antenna[:, 1]) + d.origin_en[1]
+    np.testing.assert_allclose(E[k], want_e, atol=0.01)
+    np.testing.assert_allclose(N[k], want_n, atol=0.01)
+    # 0.2 s at the drive's speed is metres along the road, not centimetres
+    E0, N0 = latlon_to_utm(now.poses.lat, now.poses.lon)
+    assert np.median(np.hypot(E[k] - E0[k], N[k] - N0[k])) > 1.5
+    with pytest.raises(ValueError, match=r"gnss latency: must lie in \[-1, 1\] s"):
+        GnssModel(latency=2.0)

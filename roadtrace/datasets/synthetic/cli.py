@@ -30,6 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="recorded poses: std of the azimuth error, degrees, smooth over 3 s (default 0.15)")
     parser.add_argument("--gnss-heading-bias", dest="gnss_heading_bias", type=float, default=0.0,
                         help="recorded poses: degrees added to every azimuth (an INS misalignment; default 0)")
+    parser.add_argument("--gnss-latency", dest="gnss_latency", type=float, default=0.0,
+                        help="recorded poses: s by which the GNSS/INS stream lags the sensors (default 0)")
     parser.add_argument("--calib-error", dest="calib_error", default="0,0,0", metavar="YAW,PITCH,ROLL",
                         help="degrees by which the recorded lidar-camera calibration is off the camera "
                              "that renders the images (yaw left, pitch down, roll; default 0,0,0)")
@@ -72,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         lidar, camera = sensor_models(args.lidar, args.lidar_height, args.fov, args.camera_z,
                                       args.width, args.height)
         gnss = GnssModel(position_noise=args.gnss_position_noise, heading_noise=args.gnss_heading_noise,
-                         heading_bias=args.gnss_heading_bias)
+                         heading_bias=args.gnss_heading_bias, latency=args.gnss_latency)
         err = args.calib_error.split(",")
         syn = Synthesizer(cfg.scene, frames=args.frames, seed=args.seed, every=args.every,
                           config=cfg, camera=camera, lidar=lidar, gnss=gnss, calibration_error=err)

@@ -74,7 +74,8 @@ class GnssModel:
     AR(1) noise of correlation time ``position_tau`` s; ``heading_noise``: degrees, the
     azimuth's error, smooth with ``heading_tau`` s; ``heading_bias``: degrees added to every
     azimuth (an INS's misalignment; a true-north azimuth read as grid north is about -1.9
-    here).  The defaults are the RTK-grade stream every earlier sequence was made with (3 cm,
+    here); ``latency``: s by which the stream lags the sensors (sample k reports the truth of
+    time t_k - latency: unsynchronised clocks).  The defaults are the RTK-grade stream every earlier sequence was made with (3 cm,
     0.15 degree, no bias): other values change only the recorded poses, never the scene,
     the scans, the images or the ground truth.  A bad value raises ValueError naming it."""
 
@@ -83,9 +84,10 @@ class GnssModel:
     heading_bias: float = 0.0
     position_tau: float = 2.0
     heading_tau: float = 3.0
+    latency: float = 0.0
 
     def __post_init__(self):
-        for name in ("position_noise", "heading_noise", "heading_bias", "position_tau", "heading_tau"):
+        for name in ("position_noise", "heading_noise", "heading_bias", "position_tau", "heading_tau", "latency"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"gnss {name}: must be a finite number, got {v!r}")
@@ -97,6 +99,8 @@ class GnssModel:
         for name in ("position_tau", "heading_tau"):
             if not float(getattr(self, name)) > 0.0:
                 raise ValueError(f"gnss {name}: must be > 0 s, got {getattr(self, name)}")
+        if not abs(float(self.latency)) <= 1.0:
+            raise ValueError(f"gnss latency: must lie in [-1, 1] s, got {self.latency}")
 
 
 def azimuth_from_yaw(yaw: np.ndarray) -> np.ndarray:
@@ -176,8 +180,13 @@ def drive(world: World, frames: int, every: float, seed: int, s_first: float, ta
     ne = ar1(streams("east"), n, gnss.position_noise, gnss.position_tau * GNSS_RATE)
     nn = ar1(streams("north"), n, gnss.position_noise, gnss.position_tau * GNSS_RATE)
     na = ar1(streams("heading"), n, gnss.heading_noise, gnss.heading_tau * GNSS_RATE) + gnss.heading_bias
-    lat, lon = utm_to_latlon(oe + antenna[:, 0] + ne, on + antenna[:, 1] + nn, *ORIGIN_LATLON)
-    az = np.mod(azimuth_from_yaw(yaw) + na, 360.0)
+    rec_xy, rec_yaw = antenna[:, :2], yaw
+    if gnss.latency:  # sample k reports the truth of time t_k - latency (held at the ends)
+        tr = t - gnss.latency
+        rec_xy = np.column_stack([np.interp(tr, t, antenna[:, 0]), np.interp(tr, t, antenna[:, 1])])
+        rec_yaw = np.interp(tr, t, yaw)
+    lat, lon = utm_to_latlon(oe + rec_xy[:, 0] + ne, on + rec_xy[:, 1] + nn, *ORIGIN_LATLON)
+    az = np.mod(azimuth_from_yaw(rec_yaw) + na, 360.0)
     targets = s_first + every * np.arange(frames)
     frame_ids = np.searchsorted(s, targets)
     return Drive(t, s, d, ground, lidar, R, antenna, PoseStream(lat, lon, az), frame_ids, (oe, on))
