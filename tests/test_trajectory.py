@@ -87,6 +87,7 @@ def test_gnss_heading_offset_undoes_a_biased_azimuth(road):
     off = fit_trajectory(biased, CFG)
     far = np.hypot(off.poses_xy[:, 0] - traj.poses_xy[:, 0], off.poses_xy[:, 1] - traj.poses_xy[:, 1])
     assert far.max() > 2.0  # the path 60-100 m ahead is metres off
+    assert off.poses_xy[-1, 1] - traj.poses_xy[-1, 1] > 2.0  # to the left: azimuths run clockwise
     fixed = fit_trajectory(biased, CFG.replace(gnss_heading_offset=2.0))
     np.testing.assert_allclose(fixed.poses_xy, traj.poses_xy, atol=1e-6)
     np.testing.assert_allclose(fixed.poses_heading, traj.poses_heading, atol=1e-9)
