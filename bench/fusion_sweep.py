@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.generalization import CANDIDATES, iou as _iou
+from roadtrace.core import atomic
 
 SWEEPABLE_PREFIXES = ("fusion_", "crf")
 BELOW = 0.89
@@ -173,20 +174,20 @@ def sweep_sequence(seq_dir: Path, cached: Path, names: list[str], calibration: b
         lidar, camera = z["lidar"], z["camera"]
     if len(lidar) != len(seq):
         raise SweepError(f"{cached}: {len(lidar)} cached frames, the sequence has {len(seq)}")
-    frames = [seq[i] for i in range(len(seq))]
-    has_gt = [f.gt_mask is not None for f in frames]
+    # images and ground truth only: the scans were read (and labelled) once, by cache_sequence
+    frames = [seq.image_and_gt(i) for i in range(len(seq))]
+    has_gt = [g is not None for _, g in frames]
     if any(has_gt) and not all(has_gt):
-        raise SweepError(f"{seq_dir}: frame {frames[has_gt.index(False)].name} has no ground truth, "
-                         f"frame {frames[has_gt.index(True)].name} has")
+        raise SweepError(f"{seq_dir}: frame {seq.frame_names[has_gt.index(False)]} has no ground truth, "
+                         f"frame {seq.frame_names[has_gt.index(True)]} has")
     gt = all(has_gt)
     counts = {n: [] for n in names} if gt else None
     drift = {n: [] for n in names}
     calib = np.zeros(2 * bins * bins, np.int64) if calibration and gt else None
     # without ground truth: which cue bins each variant's removed pixels come from
     removed = {n: np.zeros(bins * bins, np.int64) for n in names} if calibration and not gt else None
-    if overlays is not None:
-        import cv2
-    for i, f in enumerate(frames):
+    for i, (image, gt_mask) in enumerate(frames):
+        name = seq.frame_names[i]
         ll, lc = lidar[i], camera[i]
         if calibration:  # the bins only where they are counted
             known = np.isfinite(ll) & np.isfinite(lc)
@@ -195,21 +196,18 @@ def sweep_sequence(seq_dir: Path, cached: Path, names: list[str], calibration: b
         for n, cfg in cfgs.items():
             soft = fuse_lidar_camera(ll, lc, unknown=0.0, mode=cfg.fusion_mode,
                                      lidar_weight=cfg.fusion_lidar_weight)
-            mask = binary_label(f.image, soft, cfg).astype(bool)
+            mask = binary_label(image, soft, cfg).astype(bool)
             first = mask if first is None else first
             drift[n].append(drift_counts(first, mask))
             if gt:
-                c = confusion(mask, f.gt_mask)
+                c = confusion(mask, gt_mask)
                 counts[n].append([c.tp, c.fp, c.fn])
             if removed is not None:
                 removed[n] += np.bincount(cell[known & first & ~mask], minlength=bins * bins)
             if overlays is not None and n != names[0]:
-                d = overlays / n
-                d.mkdir(parents=True, exist_ok=True)
-                png = cv2.imencode(".png", cv2.cvtColor(diff_overlay(f.image, first, mask), cv2.COLOR_RGB2BGR))[1]
-                (d / f"{seq_dir.name}_{f.name}.png").write_bytes(png.tobytes())
+                atomic.write_png(overlays / n / f"{seq_dir.name}_{name}.png", diff_overlay(image, first, mask))
         if calib is not None:
-            calib += np.bincount(cell[known] + bins * bins * f.gt_mask[known].astype(np.int64),
+            calib += np.bincount(cell[known] + bins * bins * gt_mask[known].astype(np.int64),
                                  minlength=2 * bins * bins)
     if calib is not None:  # [road, all]: the second half counted road pixels only
         road = calib[bins * bins:]
@@ -358,14 +356,10 @@ def main(argv=None) -> int:
                 text += "\n" + removed_table(f"{n}, sequences without ground truth",
                                              sum(removed[k][n] for k in no_gt))
     print(text)
-    a.out.mkdir(parents=True, exist_ok=True)
-    tmp = a.out / "fusion_sweep.json.part"
-    tmp.write_text(json.dumps({"variants": {n: VARIANTS[n] for n in names}, "groups": groups,
-                               "counts": counts, "drift": drift, "seconds": time.perf_counter() - t0,
-                               "calibration": {k: v.tolist() for k, v in calib.items()},
-                               "removed": {k: {n: v.tolist() for n, v in r.items()} for k, r in removed.items()}},
-                              indent=1))
-    tmp.rename(a.out / "fusion_sweep.json")
+    atomic.write_json(a.out / "fusion_sweep.json", {
+        "variants": {n: VARIANTS[n] for n in names}, "groups": groups, "counts": counts, "drift": drift,
+        "seconds": time.perf_counter() - t0, "calibration": {k: v.tolist() for k, v in calib.items()},
+        "removed": {k: {n: v.tolist() for n, v in r.items()} for k, r in removed.items()}})
     return 0
 
 

@@ -75,9 +75,10 @@ class GnssModel:
     azimuth's error, smooth with ``heading_tau`` s; ``heading_bias``: degrees added to every
     azimuth (an INS's misalignment; a true-north azimuth read as grid north is about -1.9
     here); ``latency``: s by which the stream lags the sensors (sample k reports the truth of
-    time t_k - latency: unsynchronised clocks).  The defaults are the RTK-grade stream every earlier sequence was made with (3 cm,
-    0.15 degree, no bias): other values change only the recorded poses, never the scene,
-    the scans, the images or the ground truth.  A bad value raises ValueError naming it."""
+    time t_k - latency: unsynchronised clocks).  The defaults are the RTK-grade stream every
+    earlier sequence was made with (3 cm, 0.15 degree, no bias, no latency): other values
+    change only the recorded poses, never the scene, the scans, the images or the ground
+    truth.  A bad value raises ValueError naming it."""
 
     position_noise: float = 0.03
     heading_noise: float = 0.15
