@@ -122,10 +122,24 @@ def row_labelers(rows, cfg: LabelerConfig, backbone=None) -> tuple[list, object]
     return labelers, backbone
 
 
+def frame_truth(frame, outlines=None, void_regions=()):
+    """(ground truth, void or None) of ``frame``, or None where it has none: its own
+    ``gt_mask``, or with ``outlines`` (``road_outlines.Outlines``, a real drive's hand-drawn
+    ground truth) the outlines of the frame of that name."""
+    if outlines is None:
+        return None if frame.gt_mask is None else (frame.gt_mask, None)
+    if frame.name not in outlines.frames:
+        return None
+    from .road_outlines import frame_masks
+
+    return frame_masks(outlines, frame.name, frame.image.shape[:2], void_regions)
+
+
 def run_ablation(seq, cfg: LabelerConfig | None = None, backbone=None, rows=ROWS,
-                 progress: bool = True, batch: int = 4) -> dict:
+                 progress: bool = True, batch: int = 4, outlines=None, void_regions=()) -> dict:
     """Confusion counts summed over frames with ground truth, and the scores, per row; each
-    row's ``frames`` lists the [tp, fp, fn] of every frame with ground truth, in order."""
+    row's ``frames`` lists the [tp, fp, fn] of every frame with ground truth, in order.
+    ``outlines``: score against these hand-drawn outlines instead (``frame_truth``)."""
     cfg = cfg or seq.config
     rows = tuple(rows)
     keys = [r.key for r in rows]
@@ -146,11 +160,12 @@ def run_ablation(seq, cfg: LabelerConfig | None = None, backbone=None, rows=ROWS
                 for lab in labelers]
         for k, frame in enumerate(frames):
             bar.update(1)
-            if frame.gt_mask is None:
+            truth = frame_truth(frame, outlines, void_regions)
+            if truth is None:
                 continue
             n += 1
             for row, out in zip(rows, outs):
-                c = confusion(out[k].mask, frame.gt_mask)
+                c = confusion(out[k].mask, truth[0], name=f"frame {frame.name}", void=truth[1])
                 counts[row.key] = counts[row.key] + c
                 per_frame[row.key].append([c.tp, c.fp, c.fn])
     bar.close()
@@ -183,6 +198,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--features", help="camera backbone name")
     p.add_argument("--beyond", action="store_true",
                    help="also the rows past the paper: accumulated labels (k=5) and the second road segment")
+    p.add_argument("--gt-outlines", metavar="FILE",
+                   help="score against hand-drawn road outlines (labeler.road_outlines), for a drive without ground truth")
+    p.add_argument("--void-region", metavar="NAME", action="append", default=[],
+                   help="with --gt-outlines: leave the outlines' region NAME unscored (repeatable)")
     p.add_argument("--quiet", action="store_true")
 
 
@@ -190,17 +209,30 @@ def run(args) -> int:
     from .config import ConfigError, from_mapping, read_params
     from roadtrace.core import atomic
     from .layouts import LayoutError, open_sequence
+    from .road_outlines import OutlineError, read_outlines
 
     try:
         overrides = read_params(args.params) if args.params else {}
         if args.features:
             overrides["features"] = args.features
         from_mapping(overrides)
+        outlines = None
+        if args.gt_outlines:
+            outlines = read_outlines(args.gt_outlines)
+            unknown = sorted(set(args.void_region) - set(outlines.regions))
+            if unknown:
+                raise OutlineError(f"--void-region {unknown[0]!r}: no such region in {args.gt_outlines} "
+                                   f"(regions: {', '.join(outlines.regions) or 'none'})")
+        elif args.void_region:
+            raise OutlineError("--void-region: needs --gt-outlines")
         seq = open_sequence(args.src, args.seq, overrides)
         if not any(seq.frame_names):
             raise LayoutError(f"{args.src}: no frames")
-        result = run_ablation(seq, rows=ROWS + (BEYOND_ROWS if args.beyond else ()), progress=not args.quiet)
-    except (ConfigError, LayoutError, FileNotFoundError) as e:
+        if outlines is not None and not set(outlines.frames) & set(seq.frame_names):
+            raise OutlineError(f"--gt-outlines {args.gt_outlines}: names none of {seq.name}'s frames")
+        result = run_ablation(seq, rows=ROWS + (BEYOND_ROWS if args.beyond else ()), progress=not args.quiet,
+                              outlines=outlines, void_regions=tuple(args.void_region))
+    except (ConfigError, LayoutError, OutlineError, FileNotFoundError) as e:
         print(f"roadtrace ablation: {e}", file=sys.stderr)
         return 2
     if result["frames"] == 0:

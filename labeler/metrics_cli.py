@@ -2,8 +2,11 @@
 
 PRED_DIR: an autolabel output (``labels/<frame>.png``) or a directory of mask PNGs.
 GT_DIR:   a directory of 0/255 mask PNGs, a directory with a ``gt/`` (or ``labels/``)
-          subfolder, or a native sequence directory (``sequence.json``; ground truth in
-          ``gt/<frame>.png``, the frames whose entry says ``"gt": true``).
+          subfolder, a native sequence directory (``sequence.json``; ground truth in
+          ``gt/<frame>.png``, the frames whose entry says ``"gt": true``), or a file of
+          hand-drawn road outlines (``labeler.road_outlines``: a real drive's ground truth;
+          their edge bands and void polygons are not scored, and ``--void-region NAME`` leaves
+          a named part of the road unscored too).
 
 The frames scored are the ground-truth frames; each needs a prediction of the same size
 (otherwise exit code 2, naming the frame, on stderr).  Predicted frames without ground truth
@@ -34,6 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also write the scores as JSON to FILE")
     parser.add_argument("--strict", action="store_true",
                         help="predicted frames without ground truth are an error too")
+    parser.add_argument("--void-region", metavar="NAME", action="append", default=[],
+                        help="with an outlines file as GT: leave its region NAME unscored (repeatable)")
 
 
 def read_mask_png(path: Path, frame: str) -> np.ndarray:
@@ -93,10 +98,36 @@ def ground_truth_frames(gt_dir: str | Path) -> dict[str, Path]:
     return frames
 
 
-def evaluate_directories(pred_dir, gt_dir, strict: bool = False) -> dict:
+def _outline_frames(path: Path, void_regions) -> dict:
+    """frame -> a loader of (road, void) from a hand-drawn outlines file."""
+    from roadtrace.labeler.road_outlines import OutlineError, frame_masks, read_outlines
+
+    try:
+        outlines = read_outlines(path)
+        unknown = sorted(set(void_regions) - set(outlines.regions))
+        if unknown:
+            raise OutlineError(f"{path}: --void-region {unknown[0]!r}: no such region "
+                               f"(regions: {', '.join(outlines.regions) or 'none'})")
+    except OutlineError as e:
+        raise MetricsError(str(e)) from None
+
+    def loader(name):
+        def load(shape):
+            try:
+                return frame_masks(outlines, name, shape, void_regions)
+            except OutlineError as e:
+                raise MetricsError(f"frame {name}: {e}") from None
+        return load
+    return {n: loader(n) for n in outlines.frames}
+
+
+def evaluate_directories(pred_dir, gt_dir, strict: bool = False, void_regions=()) -> dict:
     """Score PRED_DIR against GT_DIR (see module doc); raises MetricsError naming the frame."""
     preds = prediction_frames(pred_dir)
-    gts = ground_truth_frames(gt_dir)
+    outlines = Path(gt_dir).is_file() and Path(gt_dir).suffix == ".json"
+    if void_regions and not outlines:
+        raise MetricsError("--void-region: needs a road outlines file (.json) as GT_DIR")
+    gts = _outline_frames(Path(gt_dir), void_regions) if outlines else ground_truth_frames(gt_dir)
     missing = [n for n in gts if n not in preds]
     if missing:
         more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
@@ -107,14 +138,17 @@ def evaluate_directories(pred_dir, gt_dir, strict: bool = False) -> dict:
     total = Confusion(0, 0, 0)
     per_frame = {}
     for name in sorted(gts):
-        g = read_mask_png(gts[name], name)
         p = read_mask_png(preds[name], name)
+        if outlines:
+            g, void = gts[name](p.shape)
+        else:
+            g, void = read_mask_png(gts[name], name), None
         if p.shape != g.shape:
             raise MetricsError(
                 f"frame {name}: prediction size {p.shape[1]}x{p.shape[0]} differs from the "
                 f"ground truth's {g.shape[1]}x{g.shape[0]}"
             )
-        c = confusion(p, g, name=f"frame {name}")
+        c = confusion(p, g, name=f"frame {name}", void=void)
         per_frame[name] = c.scores()
         total = total + c
     out = dict(scores(total.tp, total.fp, total.fn))
@@ -125,7 +159,8 @@ def evaluate_directories(pred_dir, gt_dir, strict: bool = False) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        result = evaluate_directories(args.pred_dir, args.gt_dir, strict=getattr(args, "strict", False))
+        result = evaluate_directories(args.pred_dir, args.gt_dir, strict=getattr(args, "strict", False),
+                                      void_regions=getattr(args, "void_region", []))
     except MetricsError as e:
         print(f"roadtrace evaluate: {e}", file=sys.stderr)
         return 2

@@ -39,12 +39,21 @@ class Confusion:
         return scores(self.tp, self.fp, self.fn)
 
 
-def confusion(pred: np.ndarray, gt: np.ndarray, name: str = "pred") -> Confusion:
-    """TP, FP, FN of a predicted road mask against the ground truth (both (H, W), truthy = road)."""
+def confusion(pred: np.ndarray, gt: np.ndarray, name: str = "pred",
+              void: np.ndarray | None = None) -> Confusion:
+    """TP, FP, FN of a predicted road mask against the ground truth (both (H, W), truthy = road).
+
+    ``void`` (optional, (H, W), truthy = not scored): pixels the ground truth leaves undecided
+    (a hand-drawn outline's edge band, a region its annotator could not call) count nowhere."""
     p = np.asarray(pred).astype(bool)
     g = np.asarray(gt).astype(bool)
     if p.shape != g.shape:
         raise MetricsError(f"{name}: shape {p.shape} differs from the ground truth {g.shape}")
+    if void is not None:
+        v = np.asarray(void).astype(bool)
+        if v.shape != g.shape:
+            raise MetricsError(f"{name}: void mask shape {v.shape} differs from the ground truth {g.shape}")
+        p, g = p & ~v, g & ~v
     tp = int(np.count_nonzero(p & g))
     return Confusion(tp, int(np.count_nonzero(p)) - tp, int(np.count_nonzero(g)) - tp)
 
