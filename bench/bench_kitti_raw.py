@@ -7,7 +7,8 @@ Default source: the 20-frame drive in a ``shared/`` folder beside the checkout, 
 tests/data.  Per frame: reading it from disk (scan, rings, image, poses), the lidar stages
 (method steps 1-10, median of ``--repeat`` runs per frame), and the whole label
 (Autolabeler: trajectory, backbone, lidar, camera, fusion, CRF; frames in order so the camera
-prototype is carried).  The baseline, in the same process: the same lidar stages on
+prototype is carried), and the same at the image's own size (``features_min_height: 0``, the
+behaviour before the backbone saw small images at 384 rows).  The baseline, in the same process: the same lidar stages on
 bench_lidar's synthetic VLP-32C frame (0.2 deg, 1224x400), so the ratio says what the
 HDL-64E's twice-as-dense scan costs whatever the machine's load.
 """
@@ -85,16 +86,22 @@ def main(argv=None) -> int:
     base = synthetic_frame(0.2)
     base_stages, base_ms = lidar_stages(base, LabelerConfig(), max(3, args.repeat))
 
-    lab = Autolabeler(cfg)
-    lab.label(frames[0])  # warm-up: backbone weights, first-call costs
-    lab.reset()
-    whole_ms, label_stage = [], {}
-    for f in frames:
-        t0 = time.perf_counter()
-        out = lab.label(f)
-        whole_ms.append(1e3 * (time.perf_counter() - t0))
-        for k, v in out.timings.items():
-            label_stage.setdefault(k, []).append(1e3 * v)
+    def whole_label(config) -> tuple[list, dict]:
+        lab = Autolabeler(config)
+        lab.label(frames[0])  # warm-up: backbone weights, first-call costs
+        lab.reset()
+        whole, stages = [], {}
+        for f in frames:
+            t0 = time.perf_counter()
+            out = lab.label(f)
+            whole.append(1e3 * (time.perf_counter() - t0))
+            for k, v in out.timings.items():
+                stages.setdefault(k, []).append(1e3 * v)
+        return whole, stages
+
+    whole_ms, label_stage = whole_label(cfg)
+    # the baseline of features_min_height, same process: the backbone at the image's own size
+    own_ms, own_stage = whole_label(cfg.replace(features_min_height=0))
 
     med = statistics.median
     res = {
@@ -108,6 +115,8 @@ def main(argv=None) -> int:
         "lidar_over_baseline": med(lidar_ms) / base_ms,
         "label_stages_ms": {k: med(v) for k, v in label_stage.items()},
         "whole_label_ms": med(whole_ms),
+        "own_size_label_stages_ms": {k: med(v) for k, v in own_stage.items()},
+        "own_size_whole_label_ms": med(own_ms),
     }
     print(f"KITTI raw {args.drive}: {len(frames)} frames from {src}, one thread, medians per frame")
     print(f"  scan {res['points_per_scan']:.0f} points, image {res['image'][1]}x{res['image'][0]}")
@@ -119,6 +128,11 @@ def main(argv=None) -> int:
     for k, v in res["label_stages_ms"].items():
         print(f"  label {k:<22s} {v:8.1f} ms")
     print(f"  whole label                     {res['whole_label_ms']:8.1f} ms")
+    own = res["own_size_label_stages_ms"]
+    print(f"  at the image's own size (features_min_height 0, same process): whole label "
+          f"{res['own_size_whole_label_ms']:.1f} ms, backbone {own['backbone']:.1f} ms, camera {own['camera']:.1f} ms; "
+          f"the default's backbone {res['label_stages_ms']['backbone'] / own['backbone']:.1f} x, "
+          f"its label without the backbone {(res['whole_label_ms'] - res['label_stages_ms']['backbone']) / (res['own_size_whole_label_ms'] - own['backbone']):.2f} x")
     if args.json_file:
         Path(args.json_file).write_text(json.dumps(res, indent=2))
     return 0

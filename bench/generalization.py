@@ -137,6 +137,9 @@ CANDIDATES = {
     # (docs/camera-tuning.md "Shade-normalised camera input")
     "shade0.05": dict(features_shade_sigma=0.05),
     "shade0.1": dict(features_shade_sigma=0.1),
+    # the backbone at the image's own size, as before features_min_height (docs/camera-tuning.md
+    # "The patch grid of small images"): the same as default at 1224x400
+    "own-size": dict(features_min_height=0),
 }
 PAIRINGS = (("C+H", "H"), ("C+G", "G"), ("C+H+G", "H+G"), ("C+H+G+CRF", "H+G+CRF"))
 

@@ -83,6 +83,13 @@ class LabelerConfig:
     features_layers: tuple[str, ...] = ("stage3", "stage4", "stage5")
     features_stride: int = 8
     features_normalization: str = "tf"
+    # efficientnet-lite0 only: an image that would give the backbone fewer rows than this is
+    # scaled up (aspect kept, to the nearest multiple of 32) so that it gives this many, so a
+    # small image gets the patch grid a camera-sized one gets.  The paper's DINOv2 sees every
+    # image at 392 rows; 384 leaves KITTI's 1242x375 (1248x384) and the protocol's 1224x400 as
+    # they were.  0: the image's own size (the behaviour before).  docs/camera-tuning.md "The
+    # patch grid of small images".
+    features_min_height: int = 384
     # Shade normalisation of the backbone's input (None: off, the method): each pixel's colour
     # is scaled by the image's mean luminance over its neighbourhood's (a Gaussian of this many
     # image widths), so a lane in a building's shade looks more like the same asphalt in the
@@ -366,6 +373,8 @@ def _validate_camera(cfg: LabelerConfig) -> None:
         bad = [x for x in layers if x not in STAGE_NAMES]
         if bad:
             raise ConfigError(f"features_layers: unknown stage {bad[0]!r} (known: {', '.join(STAGE_NAMES)})")
+    if not 0 <= cfg.features_min_height <= 2048:
+        raise ConfigError(f"features_min_height: must be in [0, 2048] rows, got {cfg.features_min_height}")
     if cfg.features_stride not in FEATURE_STRIDES:
         raise ConfigError(f"features_stride: must be one of {FEATURE_STRIDES}, got {cfg.features_stride}")
     if not 0 <= cfg.camera_negative_top_rows < 1:

@@ -12,7 +12,8 @@ from roadtrace.core.settings import read_mapping_file
 
 # Labeler params that name backbones, files and devices on the server: never set per call.
 SERVER_KEYS = ("features", "features_checkpoint", "features_device", "features_batch_size",
-               "features_layers", "features_stride", "features_normalization", "features_shade_sigma")
+               "features_layers", "features_stride", "features_normalization", "features_shade_sigma",
+               "features_min_height")
 TOKEN_ENV = "ROADTRACE_TOKEN"
 MiB = 1024 * 1024
 MAX_ID_CHARS = 256  # request ids (echoed back) longer than this are refused

@@ -69,7 +69,7 @@ def test_candidates_keep_their_figures_when_the_defaults_move():
     for name, field in (("crf-sxy40", "crf_bilateral_sxy"), ("crf-sxy60", "crf_bilateral_sxy"),
                         ("crf-sxy80", "crf_bilateral_sxy"), ("crf-srgb13", "crf_bilateral_srgb"),
                         ("lidar-w0.75", "fusion_lidar_weight"), ("lidar-w0.5", "fusion_lidar_weight"),
-                        ("camera-confidence", "fusion_mode")):
+                        ("camera-confidence", "fusion_mode"), ("own-size", "features_min_height")):
         cfg = asdict(base.replace(**CANDIDATES[name]))
         assert {k for k, v in asdict(base).items() if cfg[k] != v} == {field}, name
     below = base.replace(**CANDIDATES["check-below0.5"])

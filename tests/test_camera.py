@@ -176,6 +176,28 @@ def test_efficientnet_layers_and_stride_are_configurable():
         create_backbone("efficientnet-lite0", device="cpu", stride=12)
 
 
+def test_a_small_image_gets_the_patch_grid_of_a_camera_sized_one():
+    """features_min_height: an image whose own size would give the backbone fewer rows is
+    scaled up to give that many; KITTI's 1242x375 (384 rows already) and 1224x400 are not."""
+    from roadtrace.labeler.camera.efficientnet import input_size_for
+
+    assert input_size_for(120, 397, min_height=384) == (384, 1280)
+    assert input_size_for(120, 397) == (128, 384)
+    assert input_size_for(136, 408, min_height=384) == (384, 1152)
+    assert input_size_for(375, 1242, min_height=384) == input_size_for(375, 1242) == (384, 1248)
+    assert input_size_for(400, 1224, min_height=384) == (416, 1216)
+    bb = CameraLabeler(config=LabelerConfig()).backbone
+    assert bb.min_height == 384
+    f = bb.features(np.full((120, 397, 3), 128, np.uint8))
+    assert f.shape[1:3] == (48, 160)  # stride 8 on 384x1280; 16x48 at the image's own size
+    assert CameraLabeler(config=LabelerConfig(features_min_height=0)).backbone.features(
+        np.full((120, 397, 3), 128, np.uint8)).shape[1:3] == (16, 48)
+    with pytest.raises(ConfigError, match="^features_min_height:"):
+        from_mapping({"features_min_height": -1})
+    with pytest.raises(BackboneError, match="features_min_height"):
+        create_backbone("efficientnet-lite0", device="cpu", min_height=1.5)
+
+
 def test_efficientnet_bad_checkpoint_is_named(tmp_path):
     missing = tmp_path / "nope.pth"
     with pytest.raises(BackboneError, match=f"features_checkpoint {missing}: no such file"):

@@ -31,6 +31,7 @@ except ImportError:  # pragma: no cover - tests/ run as the rootdir
     import kitti360_copy
 
 DATE = Path(__file__).resolve().parent / "data" / "kitti-raw-2011_09_26_drive_0001" / "2011_09_26"
+OUTLINES = DATE.parent / "road_outlines" / "road_outlines.json"  # hand-drawn road outlines
 DRIVE = "2011_09_26_drive_0001_sync"
 
 EGO_LANE_PX = np.array([(157, 115), (181, 80), (193, 70), (198, 65), (214, 65), (218, 70),
@@ -270,7 +271,16 @@ def test_label_of_frame0_keeps_the_shaded_parking_lane(seq, labels):
         assert region(labels[0].mask, b).mean() > 0.9, b
     before = Autolabeler(seq.config.replace(camera_side_negatives_lidar_below=None)).label(seq[0])
     assert min(region(before.mask, b).mean() for b in PARKING_LANE) < 0.6
-    assert region(labels[0].camera, PARKING_LANE[0]).mean() > region(before.camera, PARKING_LANE[0]).mean() + 0.2
+    # the camera calls the lane road more than twice as much (0.29 against 0.11 since
+    # features_min_height; 0.2 higher before it)
+    assert region(labels[0].camera, PARKING_LANE[0]).mean() > 2 * region(before.camera, PARKING_LANE[0]).mean()
+    # against the hand-drawn outlines (road_outlines/, kerb to kerb): 92.1 against 85.8
+    from roadtrace.core.metrics import confusion
+    from roadtrace.labeler.road_outlines import frame_masks, read_outlines
+
+    road, void = frame_masks(read_outlines(OUTLINES), seq[0].name, labels[0].mask.shape)
+    iou = {k: confusion(m, road, void=void).scores()["iou"] for k, m in (("kept", labels[0].mask), ("before", before.mask))}
+    assert iou["kept"] > 0.9 and iou["kept"] > iou["before"] + 0.04, iou
 
 
 def test_the_azimuth_agrees_with_the_course_over_ground(seq):

@@ -16,8 +16,9 @@ Features are taken from one or several stages of the network.  Each stage's map 
 to the common grid of output stride ``stride`` (average pooling from a finer stage, bilinear
 interpolation from a coarser one, both with the pixel-centre convention), L2-normalised per
 cell within the stage (so each stage weighs the same in a cosine) and concatenated.  The
-image is first resized to the nearest multiple of 32 of ``input_scale`` x its size, so every
-stage's grid covers the image exactly.
+image is first resized to the nearest multiple of 32 of ``input_scale`` x its size (scaled up
+further where that leaves fewer than ``min_height`` rows: a small image gets the patch grid of
+a camera-sized one), so every stage's grid covers the image exactly.
 
 Stages of EfficientNet-Lite0 (name: output stride, channels):
 ``stem`` 2/32, ``stage1`` 2/16, ``stage2`` 4/24, ``stage3`` 8/40, ``stage4`` 16/80,
@@ -76,12 +77,17 @@ def default_checkpoint() -> Path:
 
 
 def input_size_for(height: int, width: int, input_scale: float = 1.0,
-                   multiple: int = INPUT_MULTIPLE) -> tuple[int, int]:
-    """Nearest multiple of ``multiple`` (at least one) of the scaled image size."""
+                   multiple: int = INPUT_MULTIPLE, min_height: int = 0) -> tuple[int, int]:
+    """Nearest multiple of ``multiple`` (at least one) of the scaled image size; the scale is
+    ``input_scale``, or where that gives the backbone fewer than ``min_height`` rows, the one
+    that gives it ``min_height`` (KITTI's 375 rows already give 384)."""
     def snap(n: float) -> int:
         return max(multiple, int(n / multiple + 0.5) * multiple)
 
-    return snap(height * input_scale), snap(width * input_scale)
+    scale = float(input_scale)
+    if min_height and snap(height * scale) < min_height:
+        scale = min_height / height
+    return snap(height * scale), snap(width * scale)
 
 
 def _check_layers(layers, stride) -> tuple[tuple[str, ...], int]:
@@ -113,6 +119,7 @@ class EfficientNetLite0Backbone(Backbone):
         layers=DEFAULT_LAYERS,
         stride: int = DEFAULT_STRIDE,
         input_scale: float = 1.0,
+        min_height: int = 0,
         batch_size: int = 4,
         normalize_layers: bool = True,
         normalization: str = "tf",
@@ -130,6 +137,9 @@ class EfficientNetLite0Backbone(Backbone):
         if not (isinstance(input_scale, (int, float)) and 0 < input_scale <= 4):
             raise BackboneError(f"input_scale: must be in (0, 4], got {input_scale!r}")
         self.input_scale = float(input_scale)
+        if not (isinstance(min_height, int) and not isinstance(min_height, bool) and 0 <= min_height <= 2048):
+            raise BackboneError(f"features_min_height: must be an integer in [0, 2048], got {min_height!r}")
+        self.min_height = min_height
         self.normalize_layers = bool(normalize_layers)
         super().__init__(device=device, batch_size=batch_size, shade_sigma=shade_sigma)
 
@@ -155,7 +165,7 @@ class EfficientNetLite0Backbone(Backbone):
         )
 
     def input_size(self, height: int, width: int) -> tuple[int, int]:
-        return input_size_for(height, width, self.input_scale)
+        return input_size_for(height, width, self.input_scale, min_height=self.min_height)
 
     def _forward(self, x):
         import torch

@@ -155,7 +155,8 @@ def backbone_options(config) -> dict:
     shade = {} if config.features_shade_sigma is None else {"shade_sigma": config.features_shade_sigma}
     if config.features == "efficientnet-lite0":
         return {"layers": tuple(config.features_layers), "stride": int(config.features_stride),
-                "normalization": config.features_normalization, **shade}
+                "normalization": config.features_normalization,
+                "min_height": int(config.features_min_height), **shade}
     return shade
 
 
