@@ -109,12 +109,12 @@ def test_evaluate_scores_against_outlines_and_leaves_void_out(tmp_path, capsys):
     pred[110:, 300:] = True  # false road on the tracks: 10 x 97 pixels
     _mask_png(tmp_path / "labels" / "0000000000.png", pred)
     _mask_png(tmp_path / "labels" / "0000000019.png", frame_masks(o, "0000000019", (120, 397))[0])
-    with pytest.raises(MetricsError, match="frame 0000000006: no prediction"):
+    with pytest.raises(MetricsError, match="frame 0000000003: no prediction"):
         metrics_cli.evaluate_directories(tmp_path, OUTLINES)
-    for name in ("0000000006", "0000000012"):
+    for name in ("0000000003", "0000000006", "0000000012", "0000000015"):
         _mask_png(tmp_path / "labels" / f"{name}.png", frame_masks(o, name, (120, 397))[0])
     res = metrics_cli.evaluate_directories(tmp_path, OUTLINES)
-    assert res["frames"] == 4 and res["fn"] == 0 and res["fp"] == int((pred & ~road & ~void).sum()) == 970
+    assert res["frames"] == 6 and res["fn"] == 0 and res["fp"] == int((pred & ~road & ~void).sum()) == 970
     lanes = metrics_cli.evaluate_directories(tmp_path, OUTLINES, void_regions=["parking-lane"])
     assert lanes["fp"] == 970 and lanes["tp"] < res["tp"]
     with pytest.raises(MetricsError, match="--void-region 'parking': no such region"):
