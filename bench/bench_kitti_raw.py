@@ -8,9 +8,9 @@ tests/data.  Per frame: reading it from disk (scan, rings, image, poses), the li
 (method steps 1-10, median of ``--repeat`` runs per frame), and the whole label
 (Autolabeler: trajectory, backbone, lidar, camera, fusion, CRF; frames in order so the camera
 prototype is carried), and the same at the image's own size (``features_min_height: 0``, the
-behaviour before the backbone saw small images at 384 rows).  The baseline, in the same process: the same lidar stages on
-bench_lidar's synthetic VLP-32C frame (0.2 deg, 1224x400), so the ratio says what the
-HDL-64E's twice-as-dense scan costs whatever the machine's load.
+behaviour before the backbone saw small images at 384 rows).  The baseline, in the same
+process: the same lidar stages on bench_lidar's synthetic VLP-32C frame (0.2 deg, 1224x400),
+so the ratio says what the HDL-64E's twice-as-dense scan costs whatever the machine's load.
 """
 from __future__ import annotations
 

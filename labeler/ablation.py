@@ -219,10 +219,7 @@ def run(args) -> int:
         outlines = None
         if args.gt_outlines:
             outlines = read_outlines(args.gt_outlines)
-            unknown = sorted(set(args.void_region) - set(outlines.regions))
-            if unknown:
-                raise OutlineError(f"--void-region {unknown[0]!r}: no such region in {args.gt_outlines} "
-                                   f"(regions: {', '.join(outlines.regions) or 'none'})")
+            outlines.check_regions(args.void_region, "--void-region")
         elif args.void_region:
             raise OutlineError("--void-region: needs --gt-outlines")
         seq = open_sequence(args.src, args.seq, overrides)

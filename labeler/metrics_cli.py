@@ -104,10 +104,7 @@ def _outline_frames(path: Path, void_regions) -> dict:
 
     try:
         outlines = read_outlines(path)
-        unknown = sorted(set(void_regions) - set(outlines.regions))
-        if unknown:
-            raise OutlineError(f"{path}: --void-region {unknown[0]!r}: no such region "
-                               f"(regions: {', '.join(outlines.regions) or 'none'})")
+        outlines.check_regions(void_regions, "--void-region")
     except OutlineError as e:
         raise MetricsError(str(e)) from None
 

@@ -3,7 +3,7 @@
 A real drive (KITTI raw, a fleet upload) has no road masks.  An annotator can still draw the
 road's outline on a few frames; this module reads such outlines and turns them into the masks
 ``core.metrics.confusion`` scores (``roadtrace evaluate PRED_DIR OUTLINES.json``,
-``bench.fusion_sweep --gt-outlines``).  The file (JSON):
+``roadtrace ablation SRC --gt-outlines OUTLINES.json``).  The file (JSON):
 
     {"format": "roadtrace-road-outlines", "version": 1,
      "image_size": [W, H],
@@ -55,6 +55,13 @@ class Outlines:
     def regions(self) -> list[str]:
         """Every region name any frame uses."""
         return sorted({n for e in self.frames.values() for n in e["regions"]})
+
+    def check_regions(self, names, option: str = "void_regions") -> None:
+        """Refuse a region name no frame uses, naming ``option`` and the known ones."""
+        unknown = sorted(set(names) - set(self.regions))
+        if unknown:
+            raise OutlineError(f"{option} {unknown[0]!r}: no such region in {self.path} "
+                               f"(regions: {', '.join(self.regions) or 'none'})")
 
 
 def _polygons(value, where: str) -> list[np.ndarray]:
@@ -166,8 +173,5 @@ def frame_masks(outlines: Outlines, frame: str, shape: tuple[int, int],
     if (shape[1], shape[0]) != (outlines.width, outlines.height):
         raise OutlineError(f"{outlines.path}: image_size {outlines.width}x{outlines.height} differs from "
                            f"frame {frame}'s {shape[1]}x{shape[0]}")
-    unknown = sorted(set(void_regions) - set(outlines.regions))
-    if unknown:
-        raise OutlineError(f"{outlines.path}: no region named {unknown[0]!r} "
-                           f"(regions: {', '.join(outlines.regions) or 'none'})")
+    outlines.check_regions(void_regions)
     return outline_masks(outlines.frames[frame], shape, outlines.void_band_px, void_regions)

@@ -54,7 +54,7 @@ def test_outline_masks_fill_the_polygon_cut_holes_and_band_only_inner_edges():
     assert void[5, 15] and void[4, 15] and void[6, 15] and not void[8, 15] and not void[2, 15]
     _, void_lane = frame_masks(o, "a", (20, 40), void_regions=("lane",))
     assert void_lane[:, 25:].all() and not void_lane[10, 22]
-    with pytest.raises(OutlineError, match="no region named 'lanes'"):
+    with pytest.raises(OutlineError, match="void_regions 'lanes': no such region"):
         frame_masks(o, "a", (20, 40), void_regions=("lanes",))
     with pytest.raises(OutlineError, match="image_size 40x20 differs from frame a's 41x20"):
         frame_masks(o, "a", (20, 41))
