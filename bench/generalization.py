@@ -137,6 +137,9 @@ CANDIDATES = {
     # (docs/camera-tuning.md "Shade-normalised camera input")
     "shade0.05": dict(features_shade_sigma=0.05),
     "shade0.1": dict(features_shade_sigma=0.1),
+    # ring centres may climb 0.3 m from the previous one instead of the method's 1 m (method
+    # step 3; README "Poses as parameters": a 1 m GNSS error put a centre up a snowbank)
+    "hfilter0.3": dict(height_filter_threshold=0.3),
     # the backbone at the image's own size, as before features_min_height (docs/camera-tuning.md
     # "The patch grid of small images"): the same as default at 1224x400
     "own-size": dict(features_min_height=0),
