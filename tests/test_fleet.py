@@ -27,8 +27,10 @@ pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
 # The paper's reference rule with a high floor: frames 2-4 of the suburb then take the camera
-# model from the frames before them, so where a chunk starts (and its warm-up) matters.
-OVERRIDES = {"min_refrence_feats": 300, "camera_reference_rule": "paper"}
+# model from the frames before them, so where a chunk starts (and its warm-up) matters.  The
+# backbone sees the 204x68 images at their own size: these tests are about where the work runs,
+# and at the default's 384 rows each frame's backbone pass costs about 30x.
+OVERRIDES = {"min_refrence_feats": 300, "camera_reference_rule": "paper", "features_min_height": 0}
 W, H = 204, 68
 
 
@@ -235,7 +237,8 @@ def slow(spec, config, backbone):  # half a second per frame: time to interrupt 
     lab.label = label_slowly
     return lab
 
-specs = [RunSpec(source=s, seq=None, overrides={"min_refrence_feats": 300, "camera_reference_rule": "paper"}) for s in sys.argv[2:]]
+specs = [RunSpec(source=s, seq=None, overrides={"min_refrence_feats": 300, "camera_reference_rule": "paper",
+                                                "features_min_height": 0}) for s in sys.argv[2:]]
 try:
     run_fleet(specs, sys.argv[1], options=FleetOptions(workers=1, chunk_frames=2, num_cpus=1,
               object_store_mb=80, progress=False, factory=slow))
@@ -328,7 +331,7 @@ def test_bad_requests_write_nothing(seqs, sequential, tmp_path):
     out = tmp_path / "mixed"
     shutil.copytree(sequential / "countryside", out / "countryside")
     with pytest.raises(RunnerError, match="min_refrence_feats"):
-        run_fleet(_specs(seqs, {"min_refrence_feats": 200}), out, options=FleetOptions(progress=False))
+        run_fleet(_specs(seqs, {**OVERRIDES, "min_refrence_feats": 200}), out, options=FleetOptions(progress=False))
     assert not (out / "suburb").exists()
 
 
@@ -339,7 +342,7 @@ def test_cli_end_to_end_and_ray_only_when_used(seqs, sequential, tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
     assert r.returncode == 0, r.stderr
     params = tmp_path / "p.yaml"
-    params.write_text("min_refrence_feats: 300\ncamera_reference_rule: paper\n")
+    params.write_text("min_refrence_feats: 300\ncamera_reference_rule: paper\nfeatures_min_height: 0\n")
     exe = [sys.executable, "-m", "roadtrace.cli", "fleet"]
     r = subprocess.run(exe + ["--out", str(tmp_path / "x"), "--chunk-frames", "0", str(seqs[0])],
                        capture_output=True, text=True, cwd=REPO)
@@ -373,7 +376,8 @@ def test_serve_autolabel_hands_large_batches_to_ray(local_ray, seqs):
     frames = list(open_sequence(seqs[0]))
     bad = frames[3].__class__(**{**frames[3].__dict__, "name": "not a name!"})
     batch = frames[:3] + [bad] + frames[4:]
-    params = dict(OVERRIDES)
+    # a backbone setting is the server's, never a call's (service.config.SERVER_KEYS)
+    params = {k: v for k, v in OVERRIDES.items() if k != "features_min_height"}
     with serve_autolabel(ServiceConfig(port=0, ray_address="local", ray_min_frames=4)) as on_ray, \
             serve_autolabel(ServiceConfig(port=0)) as local:
         backend = on_ray.servicers["roadtrace.v1.Autolabel"].ray
