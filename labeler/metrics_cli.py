@@ -27,6 +27,8 @@ import numpy as np
 from roadtrace.core import atomic
 from roadtrace.core.metrics import Confusion, MetricsError, confusion, scores
 
+from .road_outlines import OutlineError, frame_masks, read_outlines
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("pred_dir", metavar="PRED_DIR",
@@ -98,33 +100,19 @@ def ground_truth_frames(gt_dir: str | Path) -> dict[str, Path]:
     return frames
 
 
-def _outline_frames(path: Path, void_regions) -> dict:
-    """frame -> a loader of (road, void) from a hand-drawn outlines file."""
-    from roadtrace.labeler.road_outlines import OutlineError, frame_masks, read_outlines
-
-    try:
-        outlines = read_outlines(path)
-        outlines.check_regions(void_regions, "--void-region")
-    except OutlineError as e:
-        raise MetricsError(str(e)) from None
-
-    def loader(name):
-        def load(shape):
-            try:
-                return frame_masks(outlines, name, shape, void_regions)
-            except OutlineError as e:
-                raise MetricsError(f"frame {name}: {e}") from None
-        return load
-    return {n: loader(n) for n in outlines.frames}
-
-
 def evaluate_directories(pred_dir, gt_dir, strict: bool = False, void_regions=()) -> dict:
     """Score PRED_DIR against GT_DIR (see module doc); raises MetricsError naming the frame."""
     preds = prediction_frames(pred_dir)
-    outlines = Path(gt_dir).is_file() and Path(gt_dir).suffix == ".json"
-    if void_regions and not outlines:
+    outlines = None
+    if Path(gt_dir).is_file() and Path(gt_dir).suffix == ".json":
+        try:
+            outlines = read_outlines(gt_dir)
+            outlines.check_regions(void_regions, "--void-region")
+        except OutlineError as e:
+            raise MetricsError(str(e)) from None
+    elif void_regions:
         raise MetricsError("--void-region: needs a road outlines file (.json) as GT_DIR")
-    gts = _outline_frames(Path(gt_dir), void_regions) if outlines else ground_truth_frames(gt_dir)
+    gts = ground_truth_frames(gt_dir) if outlines is None else outlines.frames
     missing = [n for n in gts if n not in preds]
     if missing:
         more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
@@ -136,10 +124,13 @@ def evaluate_directories(pred_dir, gt_dir, strict: bool = False, void_regions=()
     per_frame = {}
     for name in sorted(gts):
         p = read_mask_png(preds[name], name)
-        if outlines:
-            g, void = gts[name](p.shape)
-        else:
+        if outlines is None:
             g, void = read_mask_png(gts[name], name), None
+        else:
+            try:
+                g, void = frame_masks(outlines, name, p.shape, void_regions)
+            except OutlineError as e:
+                raise MetricsError(f"frame {name}: {e}") from None
         if p.shape != g.shape:
             raise MetricsError(
                 f"frame {name}: prediction size {p.shape[1]}x{p.shape[0]} differs from the "
