@@ -143,6 +143,17 @@ CANDIDATES = {
     # the backbone at the image's own size, as before features_min_height (docs/camera-tuning.md
     # "The patch grid of small images"): the same as default at 1224x400
     "own-size": dict(features_min_height=0),
+    # the lidar-negative margin at any distance beside the trajectory (camera_negative_margin_within
+    # 0), on today's defaults: lidar negatives that look like the trajectory dropped everywhere
+    # (docs/camera-tuning.md "The far carriageway and the real drive").  Setting the margin also
+    # replaces the gradient-only teacher's (-1 within 2), so these candidates' C+G rows are not
+    # the default's; C+H+G+CRF is what they were measured on.
+    "margin-all": dict(camera_negative_margin=0.1, camera_negative_margin_within=0.0),
+    "margin-all+cc": dict(camera_negative_margin=0.1, camera_negative_margin_within=0.0,
+                          fusion_mode="camera-confidence"),
+    "margin0.3-all": dict(camera_negative_margin=0.3, camera_negative_margin_within=0.0),
+    "margin0.5-all": dict(camera_negative_margin=0.5, camera_negative_margin_within=0.0),
+    "margin-in4": dict(camera_negative_margin=0.1, camera_negative_margin_within=4.0),
 }
 PAIRINGS = (("C+H", "H"), ("C+G", "G"), ("C+H+G", "H+G"), ("C+H+G+CRF", "H+G+CRF"))
 

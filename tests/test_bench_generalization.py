@@ -72,6 +72,12 @@ def test_candidates_keep_their_figures_when_the_defaults_move():
                         ("camera-confidence", "fusion_mode"), ("own-size", "features_min_height")):
         cfg = asdict(base.replace(**CANDIDATES[name]))
         assert {k for k, v in asdict(base).items() if cfg[k] != v} == {field}, name
+    # the lidar-negative margins at any distance: the defaults with the margin and its reach moved
+    for name, m, within in (("margin-all", 0.1, 0.0), ("margin0.3-all", 0.3, 0.0),
+                            ("margin0.5-all", 0.5, 0.0), ("margin-in4", 0.1, 4.0)):
+        cfg = base.replace(**CANDIDATES[name])
+        assert (cfg.camera_negative_margin, cfg.camera_negative_margin_within) == (m, within), name
+        assert cfg.replace(camera_negative_margin=None, camera_negative_margin_within=2.0) == base, name
     below = base.replace(**CANDIDATES["check-below0.5"])
     assert {k for k, v in asdict(check).items() if asdict(below)[k] != v} == {"camera_trajectory_check_below"}
     for name, over in CANDIDATES.items():  # every other candidate pins it off
