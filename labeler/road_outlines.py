@@ -129,12 +129,14 @@ def read_outlines(path: str | Path) -> Outlines:
 
 
 def _fill(shape, polys) -> np.ndarray:
-    import cv2
+    """The union of the polygons: one fill each (``cv2.fillPoly`` given several at once fills
+    them even-odd, dropping where two drawn polygons overlap)."""
+    from .trajectory import fill_polygon
 
-    m = np.zeros(shape, np.uint8)
-    if polys:
-        cv2.fillPoly(m, [np.round(p).astype(np.int32) for p in polys], 1)
-    return m.astype(bool)
+    m = np.zeros(shape, bool)
+    for p in polys:
+        m |= fill_polygon(p, shape)
+    return m
 
 
 def outline_masks(entry: dict, shape: tuple[int, int], void_band_px: int = 1,

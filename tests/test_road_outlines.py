@@ -60,6 +60,24 @@ def test_outline_masks_fill_the_polygon_cut_holes_and_band_only_inner_edges():
         frame_masks(o, "a", (20, 41))
 
 
+def test_overlapping_polygons_fill_their_union():
+    """Two road polygons drawn overlapping (a lane and the road it belongs to) are road in
+    their overlap too; one fill of both at once would cut it out (even-odd), and so for holes,
+    void polygons and regions."""
+    sq = [[2, 2], [20, 2], [20, 14], [2, 14]]
+    shifted = [[10, 6], [30, 6], [30, 18], [10, 18]]
+    o = parse_outlines(_doc(a={"road": [sq, shifted], "void": [sq, shifted]},
+                            b={"road": [[[0, 0], [39, 0], [39, 19], [0, 19]]], "holes": [sq, shifted],
+                               "regions": {"r": [sq, shifted]}}))
+    road, void = frame_masks(o, "a", (20, 40))
+    assert road[10, 15] and road[4, 5] and road[16, 25]  # the overlap and each polygon's own part
+    assert void[10, 15]
+    road_b, void_b = frame_masks(o, "b", (20, 40), void_regions=("r",))
+    assert not road_b[10, 15] and not road_b[4, 5] and road_b[1, 35]
+    road_b, void_b = outline_masks(o.frames["b"] | {"holes": []}, (20, 40), 0, ("r",))
+    assert void_b[10, 15] and void_b[4, 5] and not void_b[1, 35]
+
+
 @pytest.mark.parametrize("change, message", [
     (dict(format="x"), "format: must be 'roadtrace-road-outlines'"),
     (dict(version=2), "version: must be 1"),
