@@ -97,6 +97,14 @@ def _worker_main(conn, factory) -> None:
 
 # ---------------------------------------------------------------------------- in the server
 class _Worker:
+    """One worker process and the server's end of its pipe.
+
+    The pipe belongs to one thread at a time (the call it is lent to, the thread starting it,
+    or the pool while it is idle), and only that thread closes it: closing a descriptor another
+    thread is reading frees its number for the next pipe, and that thread would then read the
+    wrong worker's messages.  Any thread may end the process (:meth:`end`).
+    """
+
     def __init__(self, ctx, factory):
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_worker_main, args=(child, factory), name="roadtrace-label-worker",
@@ -105,25 +113,35 @@ class _Worker:
         child.close()
 
     def wait_ready(self, timeout: float) -> None:
+        """Wait for the worker's load; on failure the worker is ended and its pipe closed."""
         if not self.conn.poll(timeout):
             self.kill()
             raise PipelineFailed(f"the label worker did not start within {timeout:g} s")
         try:
             msg = self.conn.recv()
-        except EOFError:
-            raise PipelineFailed(f"the label worker exited at start (code {self.proc.exitcode})") from None
+        except (EOFError, OSError):
+            self.kill()  # reaps it: the exit code says how it ended (-9: killed)
+            raise PipelineFailed(f"the label worker exited at start (exit code {self.proc.exitcode})") from None
         if msg[0] != "ready":
             self.kill()
             raise PipelineFailed(f"the label worker could not load the pipeline: {msg[1]}")
+        if msg[1] != self.proc.pid:
+            self.kill()
+            raise PipelineFailed(f"the label worker's pipe answered for process {msg[1]}, not {self.proc.pid}")
 
     @property
     def alive(self) -> bool:
         return self.proc.is_alive()
 
-    def kill(self) -> None:
+    def end(self) -> None:
+        """End the process (SIGKILL) and reap it; the pipe stays open for its owner to read EOF."""
         if self.proc.is_alive():
             self.proc.kill()
         self.proc.join(5)
+
+    def kill(self) -> None:
+        """End the process and close the pipe: only from the thread the pipe belongs to."""
+        self.end()
         self.conn.close()
 
 
@@ -150,6 +168,9 @@ class _Session:
                 try:
                     return w.conn.recv()
                 except (EOFError, OSError):
+                    if self.pool.closing.is_set():
+                        raise _Ended(grpc.StatusCode.UNAVAILABLE, f"{what}: the server is shutting down") from None
+                    w.end()  # reaped: its exit code says how it ended
                     raise _Ended(grpc.StatusCode.UNAVAILABLE, f"{what}: the label worker stopped "
                                  f"(exit code {w.proc.exitcode})") from None
             if self.pool.closing.is_set():
@@ -207,9 +228,12 @@ class WorkerPool:
                 w.wait_ready(timeout)
         except PipelineFailed:
             self.close()
+            for w in workers:  # their pipes are this thread's
+                w.kill()
             raise
         for w in workers:
-            self._idle.put(w)
+            if not self._put_idle(w):
+                self._replace(w)
 
     def _spawn(self) -> _Worker:
         w = _Worker(self._ctx, self.factory)
@@ -231,10 +255,8 @@ class WorkerPool:
             except PipelineFailed as e:
                 log.error("cannot restart a label worker: %s", e)
                 return
-            if self.closing.is_set():
-                w.kill()
-            else:
-                self._idle.put(w)
+            if not self._put_idle(w):
+                self._replace(w)
 
         threading.Thread(target=start_one, name="roadtrace-label-worker-start", daemon=True).start()
 
@@ -265,20 +287,40 @@ class WorkerPool:
             else:
                 try:
                     worker.conn.send(("end",))
-                    self._idle.put(worker)
                 except (OSError, ValueError):
                     self._replace(worker)
+                else:
+                    if not self._put_idle(worker):
+                        self._replace(worker)
         if ended is not None:
             if ended.code == grpc.StatusCode.CANCELLED:
                 return
             context.abort(ended.code, str(ended))
 
-    def close(self) -> None:
-        self.closing.set()
+    def _put_idle(self, w: _Worker) -> bool:
+        """Lend ``w`` to the next call; False once the pool is closing (the caller ends it)."""
         with self._lock:
+            if self.closing.is_set():
+                return False
+            self._idle.put(w)
+            return True
+
+    def close(self) -> None:
+        """End every worker now.  Idle workers' pipes are closed here; a worker lent to a call
+        or still starting keeps its pipe until that thread sees it end and closes it."""
+        with self._lock:
+            self.closing.set()
             workers = list(self._all)
             self._all.clear()
+            idle = []
+            while True:
+                try:
+                    idle.append(self._idle.get_nowait())
+                except queue.Empty:
+                    break
         for w in workers:
+            w.end()
+        for w in idle:
             w.kill()
 
 
