@@ -8,7 +8,8 @@ efficientnet-lite0 camera label fused with a lidar-like label (the road polygon 
 low-frequency boundary error, pixel noise and blur, unknown above the lidar's range) for two
 noise seeds.  The CRF lines give ms per frame and the IoU against the road polygon; the fast
 CRF's IoU difference to the full CRF is in IoU points (x100).  ``dinov2`` is timed with a
-random ViT-S/14 with 4 registers (the real ViT-g needs its checkpoint and a GPU).
+random ViT-S/14 with 4 registers (the real ViT-g needs its checkpoint and a GPU); the deeper
+EfficientNet-Lite1 and -Lite2 (where the ``backbones`` extra is installed) as ratios to Lite0.
 """
 from __future__ import annotations
 
@@ -104,6 +105,17 @@ def main(argv=None) -> int:
     ms, feats = timed(lambda: eff.features(img), args.repeat)
     res["backbone_efficientnet_lite0_ms"] = ms
     print(f"  backbone efficientnet-lite0 {eff.layers} stride {eff.stride}, grid {feats.shape[1:3]} x {feats.shape[3]}: {ms:8.1f} ms")
+    from roadtrace.labeler.camera.registry import BackboneError
+
+    for name in ("efficientnet-lite1", "efficientnet-lite2"):  # the [backbones] extra's weights
+        try:
+            deeper = create_backbone(name, device="cpu")
+        except BackboneError as e:
+            print(f"  backbone {name}: skipped ({e})")
+            continue
+        ms_d, f = timed(lambda: deeper.features(img), args.repeat)
+        res[f"backbone_{name.replace('-', '_')}_ms"] = ms_d
+        print(f"  backbone {name}, grid {f.shape[1:3]} x {f.shape[3]}: {ms_d:8.1f} ms = {ms_d / ms:.2f} x lite0")
 
     if not args.no_dinov2:
         import timm

@@ -72,18 +72,18 @@ class LabelerConfig:
     camera_min_patches: int = 16
     camera_reference_fraction: float = 0.5
     camera_label_std: float = 0.6  # sigma_C
-    features: str = "efficientnet-lite0"  # backbone registry name
+    features: str = "efficientnet-lite0"  # backbone registry name (efficientnet-lite0/1/2, dinov2)
     features_checkpoint: str | None = None  # local weights file (dinov2: required)
     features_device: str = "auto"  # auto | cpu | cuda | cuda:N
     features_batch_size: int = 4
-    # efficientnet-lite0 only (docs/camera-tuning.md): stages concatenated on one grid of
+    # efficientnet-lite* only (docs/camera-tuning.md): stages concatenated on one grid of
     # output stride features_stride, each L2-normalised; input normalisation "tf" ((x - 127)
     # / 128, what the TF-trained Lite weights expect) or "imagenet" (mean/std).  The old
     # default (the paper-like setup) was stage4 + stage6, imagenet.
     features_layers: tuple[str, ...] = ("stage3", "stage4", "stage5")
     features_stride: int = 8
     features_normalization: str = "tf"
-    # efficientnet-lite0 only: an image that would give the backbone fewer rows than this is
+    # efficientnet-lite* only: an image that would give the backbone fewer rows than this is
     # scaled up (aspect kept, to the nearest multiple of 32) so that it gives this many, so a
     # small image gets the patch grid a camera-sized one gets.  The paper's DINOv2 sees every
     # image at 392 rows; 384 leaves KITTI's 1242x375 (1248x384) and the protocol's 1224x400 as
@@ -290,6 +290,7 @@ FUSION_MODES = ("mean", "confidence", "camera-confidence")  # fusion
 ACCUMULATE_FUSIONS = ("unknown", "confidence")  # accumulate
 CAMERA_REFERENCE_RULES = ("relative", "paper")  # camera.label: the 200-patch rule
 CAMERA_POSITIVE_FILTERS = ("none", "appearance", "both")  # camera.discriminant
+EFFICIENTNET_LITE_VARIANTS = ("efficientnet-lite0", "efficientnet-lite1", "efficientnet-lite2")  # camera.efficientnet
 STAGE_NAMES = ("stem", "stage1", "stage2", "stage3", "stage4", "stage5", "stage6", "stage7",
                "head")  # camera.efficientnet: the stages features_layers may name
 _CHOICES = {
@@ -369,7 +370,7 @@ def _validate_camera(cfg: LabelerConfig) -> None:
         raise ConfigError(f"features_layers: expected a non-empty list of stage names, got {layers!r}")
     if len(set(layers)) != len(layers):
         raise ConfigError(f"features_layers: a stage is named twice in {list(layers)}")
-    if cfg.features == "efficientnet-lite0":
+    if cfg.features in EFFICIENTNET_LITE_VARIANTS:
         bad = [x for x in layers if x not in STAGE_NAMES]
         if bad:
             raise ConfigError(f"features_layers: unknown stage {bad[0]!r} (known: {', '.join(STAGE_NAMES)})")

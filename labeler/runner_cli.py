@@ -16,7 +16,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--camera", help="camera folder of a KITTI raw / KITTI-360 drive "
                    "(image_02 | image_03; image_00 | image_01); sets image_stream")
     p.add_argument("--params", help="params file (YAML/JSON, the authors' parameter names)")
-    p.add_argument("--features", help="camera backbone (efficientnet-lite0 | dinov2)")
+    p.add_argument("--features", help="camera backbone (efficientnet-lite0 | efficientnet-lite1 | efficientnet-lite2 | dinov2)")
     p.add_argument("--features-checkpoint", help="local weights file for the backbone (dinov2)")
     p.add_argument("--components", default="camera,height,gradient",
                    help="cues to fuse, comma-separated subset of camera,height,gradient")

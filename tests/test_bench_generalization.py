@@ -69,7 +69,8 @@ def test_candidates_keep_their_figures_when_the_defaults_move():
     for name, field in (("crf-sxy40", "crf_bilateral_sxy"), ("crf-sxy60", "crf_bilateral_sxy"),
                         ("crf-sxy80", "crf_bilateral_sxy"), ("crf-srgb13", "crf_bilateral_srgb"),
                         ("lidar-w0.75", "fusion_lidar_weight"), ("lidar-w0.5", "fusion_lidar_weight"),
-                        ("camera-confidence", "fusion_mode"), ("own-size", "features_min_height")):
+                        ("camera-confidence", "fusion_mode"), ("own-size", "features_min_height"),
+                        ("lite1", "features"), ("lite2", "features")):
         cfg = asdict(base.replace(**CANDIDATES[name]))
         assert {k for k, v in asdict(base).items() if cfg[k] != v} == {field}, name
     # the lidar-negative margins at any distance: the defaults with the margin and its reach moved

@@ -39,7 +39,7 @@ import numpy as np
 
 from roadtrace.core.components import GRADIENT
 
-from ..config import CAMERA_SCORINGS  # listed once, in config
+from ..config import CAMERA_SCORINGS, EFFICIENTNET_LITE_VARIANTS  # listed once, in config
 from .discriminant import (
     appearance_filter,
     discriminant_label,
@@ -153,7 +153,7 @@ class CameraLabel:
 def backbone_options(config) -> dict:
     """Constructor arguments a config gives its backbone beyond name/checkpoint/device/batch."""
     shade = {} if config.features_shade_sigma is None else {"shade_sigma": config.features_shade_sigma}
-    if config.features == "efficientnet-lite0":
+    if config.features in EFFICIENTNET_LITE_VARIANTS:
         return {"layers": tuple(config.features_layers), "stride": int(config.features_stride),
                 "normalization": config.features_normalization,
                 "min_height": int(config.features_min_height), **shade}

@@ -2,7 +2,7 @@
 
     >>> from labeler.camera import create_backbone, list_backbones
     >>> list_backbones()
-    ['dinov2', 'efficientnet-lite0']
+    ['dinov2', 'efficientnet-lite0', 'efficientnet-lite1', 'efficientnet-lite2']
     >>> bb = create_backbone("efficientnet-lite0", device="cpu")
     >>> feats = bb.features(images)          # uint8 (B, H, W, 3) RGB -> float32 (B, h, w, D)
 
