@@ -132,6 +132,9 @@ def test_efficientnet_shape_and_determinism(effnet, kitti_feats):
     assert effnet.grid_shape(*img.shape[:2]) == (48, 156)
     assert kitti_feats.shape == (1, 48, 156, effnet.dim) and kitti_feats.dtype == np.float32
     assert effnet.dim == 40 + 80 + 112  # default layers stage3 + stage4 + stage5
+    from roadtrace.labeler.camera.efficientnet import STAGE_CHANNELS
+
+    assert effnet.stage_channels == STAGE_CHANNELS  # the constant the predictor reads is the network's
     assert effnet.normalization == "tf" and effnet.mean == (127 / 255,) * 3
     assert np.isfinite(kitti_feats).all()
     # each stage L2-normalised per cell

@@ -46,7 +46,8 @@ from .registry import (
 
 STAGE_STRIDES = {"stem": 2, "stage1": 2, "stage2": 4, "stage3": 8, "stage4": 16, "stage5": 16,
                  "stage6": 32, "stage7": 32, "head": 32}
-STAGE_CHANNELS = {"stem": 32,  # Lite0's (the predictor's backbone); a backbone's own: stage_channels "stage1": 16, "stage2": 24, "stage3": 40, "stage4": 80,
+# Lite0's stage widths (the predictor's backbone); a backbone's own are its stage_channels
+STAGE_CHANNELS = {"stem": 32, "stage1": 16, "stage2": 24, "stage3": 40, "stage4": 80,
                   "stage5": 112, "stage6": 192, "stage7": 320, "head": 1280}
 DEFAULT_LAYERS = ("stage3", "stage4", "stage5")
 NORMALIZATIONS = dict(zip(FEATURE_NORMALIZATIONS, (  # the names listed once, in config
