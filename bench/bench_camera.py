@@ -9,7 +9,7 @@ low-frequency boundary error, pixel noise and blur, unknown above the lidar's ra
 noise seeds.  The CRF lines give ms per frame and the IoU against the road polygon; the fast
 CRF's IoU difference to the full CRF is in IoU points (x100).  ``dinov2`` is timed with a
 random ViT-S/14 with 4 registers (the real ViT-g needs its checkpoint and a GPU); the deeper
-EfficientNet-Lite1 and -Lite2 (where the ``backbones`` extra is installed) as ratios to Lite0.
+EfficientNet-Lite1 and -Lite2 (where their weight packages are installed) as ratios to Lite0.
 """
 from __future__ import annotations
 
@@ -107,7 +107,7 @@ def main(argv=None) -> int:
     print(f"  backbone efficientnet-lite0 {eff.layers} stride {eff.stride}, grid {feats.shape[1:3]} x {feats.shape[3]}: {ms:8.1f} ms")
     from roadtrace.labeler.camera.registry import BackboneError
 
-    for name in ("efficientnet-lite1", "efficientnet-lite2"):  # the [backbones] extra's weights
+    for name in ("efficientnet-lite1", "efficientnet-lite2"):  # weights: [label] and [backbones]
         try:
             deeper = create_backbone(name, device="cpu")
         except BackboneError as e:

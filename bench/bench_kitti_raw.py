@@ -8,7 +8,8 @@ tests/data.  Per frame: reading it from disk (scan, rings, image, poses), the li
 (method steps 1-10, median of ``--repeat`` runs per frame), and the whole label
 (Autolabeler: trajectory, backbone, lidar, camera, fusion, CRF; frames in order so the camera
 prototype is carried), and the same at the image's own size (``features_min_height: 0``, the
-behaviour before the backbone saw small images at 384 rows).  The baseline, in the same
+behaviour before the backbone saw small images at 384 rows), and with the default backbone
+(EfficientNet-Lite0; the KITTI params' is Lite1).  The baseline, in the same
 process: the same lidar stages on bench_lidar's synthetic VLP-32C frame (0.2 deg, 1224x400),
 so the ratio says what the HDL-64E's twice-as-dense scan costs whatever the machine's load.
 """
@@ -102,6 +103,8 @@ def main(argv=None) -> int:
     whole_ms, label_stage = whole_label(cfg)
     # the baseline of features_min_height, same process: the backbone at the image's own size
     own_ms, own_stage = whole_label(cfg.replace(features_min_height=0))
+    # the KITTI params' backbone (Lite1) against the default's (Lite0), same process
+    lite0_ms, lite0_stage = whole_label(cfg.replace(features="efficientnet-lite0"))
 
     med = statistics.median
     res = {
@@ -117,6 +120,9 @@ def main(argv=None) -> int:
         "whole_label_ms": med(whole_ms),
         "own_size_label_stages_ms": {k: med(v) for k, v in own_stage.items()},
         "own_size_whole_label_ms": med(own_ms),
+        "features": cfg.features,
+        "lite0_label_stages_ms": {k: med(v) for k, v in lite0_stage.items()},
+        "lite0_whole_label_ms": med(lite0_ms),
     }
     print(f"KITTI raw {args.drive}: {len(frames)} frames from {src}, one thread, medians per frame")
     print(f"  scan {res['points_per_scan']:.0f} points, image {res['image'][1]}x{res['image'][0]}")
@@ -133,6 +139,11 @@ def main(argv=None) -> int:
           f"{res['own_size_whole_label_ms']:.1f} ms, backbone {own['backbone']:.1f} ms, camera {own['camera']:.1f} ms; "
           f"the default's backbone {res['label_stages_ms']['backbone'] / own['backbone']:.1f} x, "
           f"its label without the backbone {(res['whole_label_ms'] - res['label_stages_ms']['backbone']) / (res['own_size_whole_label_ms'] - own['backbone']):.2f} x")
+    l0 = res["lite0_label_stages_ms"]
+    print(f"  with efficientnet-lite0 (the default; the KITTI params' is {cfg.features}, same process): whole label "
+          f"{res['lite0_whole_label_ms']:.1f} ms, backbone {l0['backbone']:.1f} ms; {cfg.features}'s backbone "
+          f"{res['label_stages_ms']['backbone'] / l0['backbone']:.2f} x, its whole label "
+          f"{res['whole_label_ms'] / res['lite0_whole_label_ms']:.2f} x")
     if args.json_file:
         Path(args.json_file).write_text(json.dumps(res, indent=2))
     return 0

@@ -154,7 +154,7 @@ CANDIDATES = {
     "margin0.3-all": dict(camera_negative_margin=0.3, camera_negative_margin_within=0.0),
     "margin0.5-all": dict(camera_negative_margin=0.5, camera_negative_margin_within=0.0),
     "margin-in4": dict(camera_negative_margin=0.1, camera_negative_margin_within=4.0),
-    # The deeper EfficientNet-Lite backbones (the [backbones] extra's weights), the camera's
+    # The deeper EfficientNet-Lite backbones (weights: Lite1 in [label], Lite2 in [backbones]), the camera's
     # settings as tuned on Lite0 (docs/camera-tuning.md "A deeper backbone").
     "lite1": dict(features="efficientnet-lite1"),
     "lite2": dict(features="efficientnet-lite2"),

@@ -76,6 +76,7 @@ def test_layout_detected_with_the_recordings_params(seq):
     cfg = seq.config
     assert cfg.center_scan_loc == (1.9, 0.0, -1.73) and cfg.track_width == 1.6
     assert cfg.scan_max_range == 120.0 and cfg.min_trajectory_length == 30.0
+    assert cfg.features == "efficientnet-lite1"  # the KITTI params' camera backbone
     # a user's params still win, and the drive folder itself opens the same drive
     s2 = open_sequence(DATE / DRIVE, None, {"track_width": 1.5})
     assert s2.config.track_width == 1.5 and s2.frame_names == seq.frame_names
@@ -271,10 +272,10 @@ def test_label_of_frame0_keeps_the_shaded_parking_lane(seq, labels):
         assert region(labels[0].mask, b).mean() > 0.9, b
     before = Autolabeler(seq.config.replace(camera_side_negatives_lidar_below=None)).label(seq[0])
     assert min(region(before.mask, b).mean() for b in PARKING_LANE) < 0.6
-    # the camera calls the lane road more than twice as much (0.29 against 0.11 since
-    # features_min_height; 0.2 higher before it)
-    assert region(labels[0].camera, PARKING_LANE[0]).mean() > 2 * region(before.camera, PARKING_LANE[0]).mean()
-    # against the hand-drawn outlines (road_outlines/, kerb to kerb): 92.1 against 85.8
+    # the camera calls the lane road almost twice as much (0.18 against 0.10 with the KITTI
+    # params' Lite1; 0.29 against 0.11 with Lite0)
+    assert region(labels[0].camera, PARKING_LANE[0]).mean() > 1.5 * region(before.camera, PARKING_LANE[0]).mean()
+    # against the hand-drawn outlines (road_outlines/, kerb to kerb): 92.7 against 86.0
     from roadtrace.core.metrics import confusion
     from roadtrace.labeler.road_outlines import frame_masks, read_outlines
 

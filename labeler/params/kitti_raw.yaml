@@ -33,3 +33,8 @@ scan_max_range: 120.0
 # the lidar label (with the gradient cue) calls road at 0.8 or more makes it road
 # (tests/test_kitti_raw.py; docs/camera-tuning.md "Side negatives where the lidar says road").
 camera_side_negatives_lidar_below: 0.8
+# The camera backbone: EfficientNet-Lite1 (1.1x Lite0's depth, ImageNet weights in the label
+# extra).  On the drive's hand-drawn outlines C+H+G+CRF 87.7 -> 90.4 kerb to kerb (5 of 6
+# frames up) and 89.8 -> 90.7 lanes only; on the synthetic winter families it trades level
+# shoulders for the rest, so Lite0 stays the default (docs/camera-tuning.md "A deeper backbone").
+features: efficientnet-lite1
