@@ -134,6 +134,38 @@ def label_bins(ll: np.ndarray, lc: np.ndarray, bins: int) -> np.ndarray:
             + np.clip((np.nan_to_num(lc) * bins).astype(np.int64), 0, bins - 1))
 
 
+ERROR_CUES = ("neither", "camera only", "lidar only", "both", "a cue unknown")
+
+
+def error_cues(ll: np.ndarray, lc: np.ndarray, mask: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """(2, 5) int64: the false road (``mask`` & ~``gt``, row 0) and the missed road (~``mask`` &
+    ``gt``, row 1) by which cue called the pixel road (label >= 0.5), in ``ERROR_CUES`` order:
+    neither, the camera only, the lidar only, both, or a cue unknown (NaN) there."""
+    ll, lc = np.asarray(ll, float), np.asarray(lc, float)
+    mask, gt = np.asarray(mask, bool), np.asarray(gt, bool)
+    if not (ll.shape == lc.shape == mask.shape == gt.shape):
+        raise SweepError(f"error_cues: shapes differ: lidar {ll.shape}, camera {lc.shape}, "
+                         f"mask {mask.shape}, ground truth {gt.shape}")
+    known = np.isfinite(ll) & np.isfinite(lc)
+    with np.errstate(invalid="ignore"):
+        cell = np.where(known, (ll >= 0.5) * 2 + (lc >= 0.5), 4).astype(np.int64)
+    return np.stack([np.bincount(cell[mask & ~gt], minlength=5), np.bincount(cell[~mask & gt], minlength=5)])
+
+
+def disagreement_ceiling(tp_fp_fn, errors: np.ndarray) -> list[int]:
+    """[tp, fp, fn] of a fusion that were right wherever the two cues disagree (the camera only
+    or the lidar only calls road) and kept the first variant's mask elsewhere: that variant's
+    summed ``tp_fp_fn`` with its disagreeing false road removed and its disagreeing missed road
+    made true.  A ceiling for any fusion rule (it reads the ground truth), not a rule."""
+    tp, fp, fn = (int(v) for v in tp_fp_fn)
+    e = np.asarray(errors, np.int64)
+    fix_fp, fix_fn = int(e[0, 1] + e[0, 2]), int(e[1, 1] + e[1, 2])
+    if fix_fp > fp or fix_fn > fn:
+        raise SweepError(f"error_cues: {fix_fp} disagreeing false / {fix_fn} missed pixels, "
+                         f"more than the counts' {fp} / {fn}")
+    return [tp + fix_fn, fp - fix_fp, fn - fix_fn]
+
+
 def drift_counts(first: np.ndarray, mask: np.ndarray) -> list[int]:
     """[road pixels of ``mask``, pixels of ``first``'s road it removes, pixels it adds]."""
     first, mask = first.astype(bool), mask.astype(bool)
@@ -159,7 +191,9 @@ def sweep_sequence(seq_dir: Path, cached: Path, names: list[str], calibration: b
     fp, fn]; None for a sequence without ground truth), ``drift`` (per variant the per-frame
     ``drift_counts`` against the first variant's mask) and, with ``calibration``,
     ``calibration``: (2, bins, bins) ground-truth road pixels and all pixels per (l_lidar bin,
-    l_cam bin) where both labels are known (None without ground truth), and ``removed`` (None
+    l_cam bin) where both labels are known (None without ground truth), ``error_cues`` (with
+    ``calibration`` and ground truth: ``error_cues`` of the first variant, summed over the
+    frames), and ``removed`` (None
     with ground truth): per variant, (bins, bins) counts of the known pixels it removes from the
     first's mask.  A
     sequence whose frames have ground truth on some frames only is refused."""
@@ -184,6 +218,7 @@ def sweep_sequence(seq_dir: Path, cached: Path, names: list[str], calibration: b
     counts = {n: [] for n in names} if gt else None
     drift = {n: [] for n in names}
     calib = np.zeros(2 * bins * bins, np.int64) if calibration and gt else None
+    errors = np.zeros((2, len(ERROR_CUES)), np.int64) if calibration and gt else None
     # without ground truth: which cue bins each variant's removed pixels come from
     removed = {n: np.zeros(bins * bins, np.int64) for n in names} if calibration and not gt else None
     for i, (image, gt_mask) in enumerate(frames):
@@ -197,6 +232,8 @@ def sweep_sequence(seq_dir: Path, cached: Path, names: list[str], calibration: b
             soft = fuse_lidar_camera(ll, lc, unknown=0.0, mode=cfg.fusion_mode,
                                      lidar_weight=cfg.fusion_lidar_weight)
             mask = binary_label(image, soft, cfg).astype(bool)
+            if first is None and errors is not None:
+                errors += error_cues(ll, lc, mask, gt_mask)
             first = mask if first is None else first
             drift[n].append(drift_counts(first, mask))
             if gt:
@@ -212,7 +249,7 @@ def sweep_sequence(seq_dir: Path, cached: Path, names: list[str], calibration: b
     if calib is not None:  # [road, all]: the second half counted road pixels only
         road = calib[bins * bins:]
         calib = np.stack([road, road + calib[:bins * bins]]).reshape(2, bins, bins)
-    return {"counts": counts, "drift": drift, "calibration": calib,
+    return {"counts": counts, "drift": drift, "calibration": calib, "error_cues": errors,
             "removed": None if removed is None else {n: v.reshape(bins, bins) for n, v in removed.items()}}
 
 
@@ -231,6 +268,25 @@ def calibration_table(title: str, c: np.ndarray) -> str:
     cells = [[f"{c[0, j, k] / c[1, j, k]:.2f}" if c[1, j, k] else "-" for k in range(bins)] for j in range(bins)]
     return bin_table(f"{title}: P(ground-truth road | l_lidar row, l_cam column), pixels where both are known",
                      cells)
+
+
+def error_cue_table(title: str, errors: dict, counts: dict, first: str) -> str:
+    """The first variant's false and missed road (thousand pixels) by which cue called it road,
+    summed over the sequences of ``errors`` (name -> ``error_cues``), and the
+    ``disagreement_ceiling`` of their ``counts`` (name -> per-frame [tp, fp, fn])."""
+    e = sum(errors.values())
+    w = max(len(c) for c in ERROR_CUES) + 2
+    lines = [f"{title}: {first}'s false and missed road, thousand pixels, by the cue that called it road (>= 0.5)",
+             " " * 14 + "".join(f"{c:>{w}}" for c in ERROR_CUES)]
+    for label, row in zip(("false road", "missed road"), e):
+        lines.append(f"{label:<14}" + "".join(f"{v / 1000:>{w}.1f}" for v in row))
+    ceil = {k: disagreement_ceiling(np.sum(np.asarray(counts[k], np.int64).reshape(-1, 3), axis=0), v)
+            for k, v in errors.items()}
+    below = sum(_iou(c) < BELOW for c in ceil.values())
+    lines.append(f"right wherever the cues disagree (a ceiling, it reads the ground truth): "
+                 f"IoU {100 * _iou(np.sum(list(ceil.values()), axis=0)):.2f}, {below} of {len(ceil)} "
+                 f"sequences below {100 * BELOW:.0f}")
+    return "\n".join(lines)
 
 
 def removed_table(title: str, c: np.ndarray) -> str:
@@ -285,7 +341,8 @@ def main(argv=None) -> int:
                    help="regex on the names of the sequences with ground truth (repeatable)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--calibration", action="store_true",
-                   help="also print P(road | l_lidar, l_cam) per group (5 bins each), and on drives "
+                   help="also print P(road | l_lidar, l_cam) per group (5 bins each) and the first "
+                        "variant's false and missed road by the cue that called it road, and on drives "
                         "without ground truth the pixels each variant removes per bin")
     p.add_argument("--overlays", type=Path, default=None,
                    help="write OVERLAYS/VARIANT/SEQ_FRAME.png: removed pixels red, added green")
@@ -310,7 +367,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
-    counts, calib, drift, removed = {}, {}, {}, {}
+    counts, calib, drift, removed, errors = {}, {}, {}, {}, {}
     for d in a.sequences:
         try:
             cached = cache_sequence(d, a.out / "cache")
@@ -323,6 +380,7 @@ def main(argv=None) -> int:
             counts[d.name] = res["counts"]
             if a.calibration:
                 calib[d.name] = res["calibration"]
+                errors[d.name] = res["error_cues"]
         elif a.calibration:
             removed[d.name] = res["removed"]
         if not a.quiet:
@@ -346,6 +404,8 @@ def main(argv=None) -> int:
         for g in groups:
             pat = re.compile(g)
             text += "\n" + calibration_table(g, sum(v for k, v in calib.items() if pat.search(k)))
+            text += "\n" + error_cue_table(g, {k: v for k, v in errors.items() if pat.search(k)},
+                                            {k: counts[k][names[0]] for k in errors}, names[0])
     no_gt = [k for k in drift if k not in counts]
     if no_gt:
         text += ("\n" if text else "") + (
@@ -359,6 +419,8 @@ def main(argv=None) -> int:
     atomic.write_json(a.out / "fusion_sweep.json", {
         "variants": {n: VARIANTS[n] for n in names}, "groups": groups, "counts": counts, "drift": drift,
         "seconds": time.perf_counter() - t0, "calibration": {k: v.tolist() for k, v in calib.items()},
+        "error_cues": {"columns": list(ERROR_CUES), "rows": ["false road", "missed road"],
+                       "counts": {k: v.tolist() for k, v in errors.items()}},
         "removed": {k: {n: v.tolist() for n, v in r.items()} for k, r in removed.items()}})
     return 0
 

@@ -59,7 +59,19 @@ def test_the_sweep_counts_are_a_full_labelling_and_its_cache_is_reused(small_sub
     assert cal.shape == (2, 5, 5) and cal[1].sum() == both.sum() and cal[0].sum() == (both & gt).sum()
     sure = both & (z["lidar"] >= 0.8) & (z["camera"] >= 0.8)
     assert cal[1, 4, 4] == sure.sum() and cal[0, 4, 4] == (sure & gt).sum()
-    assert "P(ground-truth road | l_lidar row, l_cam column)" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "P(ground-truth road | l_lidar row, l_cam column)" in printed
+    # the false and missed road by the cue that called it road: every FP and FN of the first
+    # variant, once each
+    err = np.asarray(res["error_cues"]["counts"][small_suburb.name])
+    fp, fn = (sum(fr[j] for fr in got["default"]) for j in (1, 2))
+    assert err.shape == (2, 5) and err[0].sum() == fp and err[1].sum() == fn
+    assert "default's false and missed road" in printed
+    ceiling = fusion_sweep.disagreement_ceiling([sum(fr[j] for fr in got["default"]) for j in range(3)], err)
+    # the disagreeing missed road becomes road, the disagreeing false road goes
+    assert ceiling[0] == sum(fr[0] for fr in got["default"]) + err[1, 1] + err[1, 2]
+    assert ceiling[1] == fp - err[0, 1] - err[0, 2] and ceiling[2] == fn - err[1, 1] - err[1, 2]
+    assert f"IoU {100 * ceiling[0] / sum(ceiling):.2f}, " in printed
     # a cache made under another cue configuration is not reused
     from bench.fusion_sweep import cache_sequence, cue_key
 
@@ -71,6 +83,40 @@ def test_the_sweep_counts_are_a_full_labelling_and_its_cache_is_reused(small_sub
     with pytest.raises(AssertionError, match="relabelled although the cache exists"):
         cache_sequence(small_suburb, out / "cache")
     assert "made with another cue configuration" in capsys.readouterr().err
+
+
+def test_errors_are_put_on_the_cue_that_called_the_pixel_road():
+    from bench.fusion_sweep import ERROR_CUES, error_cues
+
+    nan = np.nan
+    ll = np.array([[0.9, 0.9, 0.1, 0.1, nan, 0.5],
+                   [0.9, 0.2, 0.8, 0.3, 0.7, 0.49]])
+    lc = np.array([[0.1, 0.9, 0.9, 0.2, 0.9, 0.5],
+                   [0.9, 0.2, 0.1, 0.6, nan, 0.49]])
+    mask = np.array([[1, 1, 1, 1, 1, 1],
+                     [0, 0, 0, 0, 0, 0]], bool)
+    gt = np.array([[0, 0, 0, 0, 0, 1],
+                   [1, 1, 1, 1, 1, 1]], bool)
+    e = error_cues(ll, lc, mask, gt)
+    assert ERROR_CUES == ("neither", "camera only", "lidar only", "both", "a cue unknown")
+    # false road: lidar only, both, camera only, neither, unknown; the last pixel is true road
+    assert e[0].tolist() == [1, 1, 1, 1, 1]
+    # missed road: both, neither, lidar only, camera only, unknown, neither (0.49 < 0.5)
+    assert e[1].tolist() == [2, 1, 1, 1, 1]
+    with pytest.raises(SweepError, match="shapes differ"):
+        error_cues(ll, lc[:, :3], mask, gt)
+
+
+def test_the_disagreement_ceiling_fixes_only_the_pixels_where_the_cues_disagree():
+    from bench.fusion_sweep import disagreement_ceiling
+
+    # false road: 5 neither, 7 camera only, 11 lidar only, 13 both, 2 unknown (38 in all);
+    # missed road: 17 neither, 3 camera only, 19 lidar only, 1 both, 4 unknown (44)
+    e = np.array([[5, 7, 11, 13, 2], [17, 3, 19, 1, 4]])
+    assert disagreement_ceiling([100, 38, 44], e) == [122, 20, 22]
+    # the agreeing and unknown errors stay; a table with more than the counts is refused
+    with pytest.raises(SweepError, match="more than the counts"):
+        disagreement_ceiling([100, 10, 44], e)
 
 
 def test_variants_move_only_the_fusion_and_the_crf():
