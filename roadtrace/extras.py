@@ -40,6 +40,11 @@ COMMAND_EXTRAS: dict[str, tuple[str, ...]] = {
 }
 
 
+def extra_of(module: str) -> str | None:
+    """The extra whose distributions include the import name ``module`` (None: no extra)."""
+    return next((extra for extra, mods in EXTRA_MODULES.items() if module in mods), None)
+
+
 class MissingExtra(RuntimeError):
     """A command's extra is not installed; the message is the one line to show."""
 
