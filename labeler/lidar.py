@@ -36,6 +36,8 @@ __all__ = [
     "LidarLabels",
     "height_label",
     "gradient_label",
+    "ring_walk",
+    "lateral_offset",
     "combine_labels",
     "ring_ladder_triangles",
     "delaunay_triangles",
@@ -82,6 +84,31 @@ def height_label(
 # --------------------------------------------------------------------------------------
 # 8. gradient label
 # --------------------------------------------------------------------------------------
+def ring_walk(points: np.ndarray, group: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Step 8's walks out from each ring's centre: ``points`` (n, 3), ``group`` (n,) the ring of
+    each point, ``centre`` (R, 3).  phi = (atan2(y, x) - atan2(y_c, x_c)) mod 2 pi; returns
+    (right (n,) bool: phi > pi, the right walk; walk (n,) the distance along its walk from the
+    centre, radians in [0, pi])."""
+    pts = np.asarray(points, dtype=np.float64)
+    centre = np.asarray(centre, dtype=np.float64).reshape(-1, 3)
+    az_c = np.arctan2(centre[:, 1], centre[:, 0])
+    phi = (np.arctan2(pts[:, 1], pts[:, 0]) - az_c[np.asarray(group, np.int64)]) % _TWO_PI
+    right = phi > np.pi
+    return right, np.where(right, _TWO_PI - phi, phi)
+
+
+def lateral_offset(points: np.ndarray, group: np.ndarray, centre: np.ndarray,
+                   heading: np.ndarray) -> np.ndarray:
+    """(n,) each point's offset from its ring's centre across the road: along the normal of
+    the heading (radians, (R,)) matched to that centre, positive to the left."""
+    pts = np.asarray(points, dtype=np.float64)
+    grp = np.asarray(group, np.int64)
+    centre = np.asarray(centre, dtype=np.float64).reshape(-1, 3)
+    heading = np.asarray(heading, dtype=np.float64)
+    normal = np.stack([np.cos(heading + np.pi / 2), np.sin(heading + np.pi / 2)], 1)
+    return np.einsum("ij,ij->i", pts[:, :2] - centre[grp, :2], normal[grp])
+
+
 def gradient_label(
     points: np.ndarray,
     group: np.ndarray,
@@ -114,9 +141,7 @@ def gradient_label(
     def rel(p):  # signed azimuth of each ring's point p relative to its centre, [-pi, pi)
         return (np.arctan2(p[:, 1], p[:, 0]) - az_c + np.pi) % _TWO_PI - np.pi
 
-    phi = (np.arctan2(pts[:, 1], pts[:, 0]) - az_c[g_idx]) % _TWO_PI
-    right_side = phi > np.pi
-    walk = np.where(right_side, _TWO_PI - phi, phi)  # distance along the walk, [0, pi]
+    right_side, walk = ring_walk(pts, g_idx, centre)  # walk: distance along it, [0, pi]
     order = np.argsort(g_idx * 8.0 + right_side * 4.0 + walk, kind="stable")
     z = pts[order, 2]
     grp = g_idx[order]

@@ -33,9 +33,10 @@ import dataclasses
 
 import numpy as np
 
+from .lidar import lateral_offset, ring_walk
+
 __all__ = ["ring_runs", "continuous_runs", "second_segment_gradient", "apply_second_segment"]
 
-_TWO_PI = 2.0 * np.pi
 
 
 def ring_runs(lateral: np.ndarray, z_rel: np.ndarray, l_g: np.ndarray, height_tolerance: float,
@@ -160,12 +161,8 @@ def second_segment_gradient(points: np.ndarray, group: np.ndarray, centre: np.nd
     R = len(centre)
     if len(pts) == 0 or R == 0:
         return out, seg, z_ref
-    az_c = np.arctan2(centre[:, 1], centre[:, 0])
-    phi = (np.arctan2(pts[:, 1], pts[:, 0]) - az_c[grp]) % _TWO_PI
-    right = phi > np.pi
-    walk = np.where(right, _TWO_PI - phi, phi)
-    normal = np.stack([np.cos(heading + np.pi / 2), np.sin(heading + np.pi / 2)], 1)
-    lateral = np.einsum("ij,ij->i", pts[:, :2] - centre[grp, :2], normal[grp])
+    right, walk = ring_walk(pts, grp, centre)
+    lateral = lateral_offset(pts, grp, centre, heading)
     order = np.argsort(grp * 8.0 + right * 4.0 + walk, kind="stable")
     key = grp[order] * 2 + right[order]
     bounds = np.concatenate([[0], np.flatnonzero(np.diff(key)) + 1, [len(order)]])
