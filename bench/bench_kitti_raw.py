@@ -105,6 +105,8 @@ def main(argv=None) -> int:
     own_ms, own_stage = whole_label(cfg.replace(features_min_height=0))
     # the KITTI params' backbone (Lite1) against the default's (Lite0), same process
     lite0_ms, lite0_stage = whole_label(cfg.replace(features="efficientnet-lite0"))
+    # the road-width rule (labeler.widening, off by default) against the params', same process
+    width_ms, width_stage = whole_label(cfg.replace(width_continuity=True))
 
     med = statistics.median
     res = {
@@ -123,6 +125,8 @@ def main(argv=None) -> int:
         "features": cfg.features,
         "lite0_label_stages_ms": {k: med(v) for k, v in lite0_stage.items()},
         "lite0_whole_label_ms": med(lite0_ms),
+        "width_label_stages_ms": {k: med(v) for k, v in width_stage.items()},
+        "width_whole_label_ms": med(width_ms),
     }
     print(f"KITTI raw {args.drive}: {len(frames)} frames from {src}, one thread, medians per frame")
     print(f"  scan {res['points_per_scan']:.0f} points, image {res['image'][1]}x{res['image'][0]}")
@@ -144,6 +148,11 @@ def main(argv=None) -> int:
           f"{res['lite0_whole_label_ms']:.1f} ms, backbone {l0['backbone']:.1f} ms; {cfg.features}'s backbone "
           f"{res['label_stages_ms']['backbone'] / l0['backbone']:.2f} x, its whole label "
           f"{res['whole_label_ms'] / res['lite0_whole_label_ms']:.2f} x")
+    w = res["width_label_stages_ms"]
+    ls = res["label_stages_ms"]
+    print(f"  with width_continuity (same process): lidar stage {w['lidar']:.1f} ms against {ls['lidar']:.1f} ms "
+          f"({w['lidar'] / ls['lidar']:.2f} x), whole label without the backbone "
+          f"{res['width_whole_label_ms'] - w['backbone']:.1f} ms against {res['whole_label_ms'] - ls['backbone']:.1f} ms")
     if args.json_file:
         Path(args.json_file).write_text(json.dumps(res, indent=2))
     return 0

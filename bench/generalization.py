@@ -158,6 +158,8 @@ CANDIDATES = {
     # settings as tuned on Lite0 (docs/camera-tuning.md "A deeper backbone").
     "lite1": dict(features="efficientnet-lite1"),
     "lite2": dict(features="efficientnet-lite2"),
+    # The road keeps its width (labeler.widening; docs/camera-tuning.md "The road keeps its width").
+    "width": dict(width_continuity=True),
 }
 PAIRINGS = (("C+H", "H"), ("C+G", "G"), ("C+H+G", "H+G"), ("C+H+G+CRF", "H+G+CRF"))
 

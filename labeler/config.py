@@ -128,6 +128,15 @@ class LabelerConfig:
     segment_height_slope: float = 0.04  # m per m outward added to the height tolerance (roll)
     segment_max_slope: float = 0.08  # m per m, the run's fitted cross slope at most
     segment_flatness: float = 0.08  # m, the run ends before a point this far off its line
+    # The road keeps its width (labeler.widening): lidar road more than width_margin beyond
+    # the reference edge (the width_quantile of the edges within width_window m along the
+    # road) is capped at width_cap, so a flush yard or side street is left to the camera.
+    width_continuity: bool = False
+    width_window: float = 30.0  # m along the road
+    width_quantile: float = 0.35  # of the edges in the window, weighted by road length
+    width_margin: float = 1.0  # m beyond the reference edge
+    width_cap: float = 0.5  # the lidar label there at most (0.5: neither road nor not)
+    width_gap: float = 1.0  # m: a walk's road ends at a stretch of not-road at least this wide
     # Against copying the lidar's mistakes (labeler.camera.discriminant; off = as before):
     # "appearance": lidar positives only where a trajectory-vs-negatives model calls them road
     # (score > camera_filter_margin); "both": also drop lidar negatives that look like the
@@ -265,10 +274,11 @@ _POSITIVE = {
     "gradient_label_std", "camera_label_std", "crf_gaussian_sxy", "camera_min_patches",
     "camera_reference_fraction", "crf_bilateral_sxy", "crf_bilateral_srgb", "features_batch_size",
     "accumulate_max_distance", "accumulate_max_gap", "segment_min_width", "segment_max_width",
-    "segment_height_tolerance", "fusion_lidar_weight",
+    "segment_height_tolerance", "fusion_lidar_weight", "width_window",
 }
 _UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold",
-                  "camera_reference_fraction", "camera_trajectory_check_below"}
+                  "camera_reference_fraction", "camera_trajectory_check_below",
+                  "width_quantile", "width_cap"}
 _NON_NEGATIVE = {
     "height_filter_threshold", "distance_filter_threshold", "occlusion_filter_pixel_threshold",
     "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",
@@ -277,7 +287,8 @@ _NON_NEGATIVE = {
     "segment_min_barrier", "segment_max_barrier_width", "segment_min_rings",
     "segment_height_slope", "segment_max_slope", "segment_flatness",
     "camera_side_negatives", "camera_side_negatives_alone", "camera_negative_corridor",
-    "camera_negative_margin_within", "camera_height_positives_within",
+    "camera_negative_margin_within", "camera_height_positives_within", "width_margin",
+    "width_gap",
 }
 # The choices of the string settings, listed once: the modules that act on them import them.
 OCCLUSION_POLICIES = ("stop", "discard")  # trajectory

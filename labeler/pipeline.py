@@ -30,6 +30,7 @@ from .fusion import fuse_lidar_camera
 from .geometry import project_points
 from .lidar import LidarLabels, lidar_labels, point_pixel_label
 from .segments import apply_second_segment
+from .widening import apply_width_continuity
 from .trajectory import Trajectory, fit_trajectory
 
 @dataclass
@@ -174,6 +175,8 @@ class Autolabeler:
         ll = lidar_labels(frame, traj, self.config, components=self.lidar_components)
         if self.config.second_segment:
             ll = apply_second_segment(frame, traj, ll, self.config)
+        if self.config.width_continuity:
+            ll = apply_width_continuity(frame, traj, ll, self.config)
         return ll
 
     @staticmethod

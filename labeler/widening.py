@@ -1,0 +1,141 @@
+"""Beyond the paper: the road keeps its width along the trajectory; a local widening is not road.
+
+Method steps 7-8 call everything road that is level with the trajectory and reached without
+an upward step.  A yard, a driveway or a crossing side street flush with the road is both, so
+the lidar label widens there for a stretch of the road and the camera, taught by confident
+lidar road, follows it.  A carriageway, a parking lane or a level shoulder runs along the
+whole stretch the scan sees.
+
+Per kept ring and side the lidar label is walked outward from the ring's centre (the same
+walk as step 8); the ring's *edge* on that side is the lateral offset (across the heading)
+of its last road point (label >= 0.5) before a stretch of points that are not road at least
+``width_gap`` wide (1 m: on a shaking scan the label dips below 0.5 for a few decimetres on a
+road that goes on; a kerb or a bank ends it for good).  The edges of the rings within
+``width_window`` metres along the road, each weighted by the stretch of road its ring
+stands for, give a *reference width* per ring and side: their ``width_quantile`` (below
+the median: a widening only ever pushes edges out, so the reference follows the narrower
+stretches; not much below it, since a parked car ends a walk early too, and the open stretches
+of a parking lane between cars would read as widenings: 0.25 cost the real KITTI drive's
+kerb-to-kerb label 2.3 IoU, 0.35 nothing).  Points of a ring lying more than ``width_margin``
+beyond its reference are capped at ``width_cap`` (0.5 by default: neither road nor not road,
+so the camera decides there in the fusion and learns neither a positive nor a negative from
+them).  The choices and their figures: docs/camera-tuning.md "The road keeps its width".
+
+Loops run over rings (tens), never over points.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .lidar import lateral_offset, point_pixel_label, ring_walk
+
+__all__ = ["ring_edges", "reference_edges", "widening_mask", "apply_width_continuity"]
+
+
+def ring_edges(outward: np.ndarray, key: np.ndarray, label: np.ndarray, n_keys: int,
+               gap: float = 0.0) -> np.ndarray:
+    """The edge of each walk: ``outward`` (n,) offset across the road, outward positive,
+    ``key`` (n,) the walk (ring x side) of each point, ``label`` (n,) the lidar label, points
+    in walk order within each key (outward).  Returns (n_keys,) the outward offset of the
+    last road point (label >= 0.5) before the first stretch of points that are not road
+    reaching at least ``gap`` metres outward to the next road point (or to the walk's end);
+    ``gap`` 0: before the first point that is not road.  A shaking scan's label dips below
+    0.5 for a few decimetres on a road that goes on; a kerb or a bank ends it for good.  NaN
+    for a walk with no points or whose first point is not road."""
+    outward, label = np.asarray(outward, float), np.asarray(label, float)
+    key = np.asarray(key, np.int64)
+    edge = np.full(n_keys, np.nan)
+    if len(key) == 0:
+        return edge
+    if np.any(np.diff(key) < 0):
+        raise ValueError("key: points must be grouped by walk (sorted by key)")
+    road = label >= 0.5
+    bounds = np.concatenate([[0], np.flatnonzero(np.diff(key)) + 1, [len(key)]])
+    for a, b in zip(bounds[:-1], bounds[1:]):  # one walk per ring and side
+        if not road[a]:
+            continue
+        r = a + np.flatnonzero(road[a:b])
+        between = np.diff(r) > 1  # points that are not road between two road points
+        wide = between & (np.diff(outward[r]) >= gap)
+        j = np.flatnonzero(wide)
+        edge[key[a]] = outward[r[j[0]]] if len(j) else outward[r[-1]]
+    return edge
+
+
+def _weighted_quantile(values: np.ndarray, weights: np.ndarray, q: float) -> float:
+    o = np.argsort(values)
+    v, w = values[o], weights[o]
+    c = np.cumsum(w)
+    return float(v[np.searchsorted(c, q * c[-1])])
+
+
+def reference_edges(edge: np.ndarray, along: np.ndarray, window: float, quantile: float) -> np.ndarray:
+    """Per ring (``edge`` (R,), NaN: none; ``along`` (R,) the ring centre's distance along
+    the road, increasing), the ``quantile`` of the edges of the rings within ``window``/2
+    before or after it, each weighted by the stretch of road it stands for (half the gaps to
+    its neighbours: near rings lie dense, far rings sparse).  NaN where no ring has an edge."""
+    edge, along = np.asarray(edge, float), np.asarray(along, float)
+    R = len(edge)
+    out = np.full(R, np.nan)
+    if R == 0:
+        return out
+    gaps = np.diff(along)
+    w = np.zeros(R)
+    w[:-1] += gaps / 2
+    w[1:] += gaps / 2
+    w = np.maximum(w, 1e-3)
+    has = np.isfinite(edge)
+    for g in range(R):  # over rings
+        near = has & (np.abs(along - along[g]) <= window / 2)
+        if near.any():
+            out[g] = _weighted_quantile(edge[near], w[near], quantile)
+    return out
+
+
+def widening_mask(outward: np.ndarray, key: np.ndarray, reference: np.ndarray,
+                  margin: float) -> np.ndarray:
+    """(n,) bool: points more than ``margin`` beyond their walk's ``reference`` edge."""
+    ref = np.asarray(reference, float)[np.asarray(key, np.int64)]
+    return np.isfinite(ref) & (np.asarray(outward, float) > ref + margin)
+
+
+def apply_width_continuity(frame, traj, ll, cfg):
+    """``ll`` (labeler.lidar.LidarLabels of ``frame``) with the lidar label capped at
+    ``cfg.width_cap`` beyond the reference width (module docstring), its pixel label redone;
+    unchanged without a trajectory or where nothing widens."""
+    if traj.empty:
+        return ll
+    R = len(traj.ring)
+    ring_pos = np.full(frame.scan.n_rings, -1, dtype=np.int64)
+    ring_pos[traj.ring] = np.arange(R)
+    sel = np.flatnonzero(traj.fov & np.isfinite(ll.lidar))
+    grp = ring_pos[frame.scan.ring[sel]]
+    sel, grp = sel[grp >= 0], grp[grp >= 0]
+    if len(sel) == 0:
+        return ll
+    pts = frame.scan.points[sel]
+    centre = traj.center
+    right, walk = ring_walk(pts, grp, centre)
+    lateral = lateral_offset(pts, grp, centre, traj.heading)
+    outward = np.where(right, -lateral, lateral)
+    key = grp * 2 + right
+    order = np.argsort(key * 8.0 + walk, kind="stable")
+    lab = ll.lidar[sel]
+    edge = ring_edges(outward[order], key[order], lab[order], 2 * R, cfg.width_gap)
+    # distance along the road: the arc through the ring centres, near to far
+    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centre[:, :2], axis=0), axis=1))])
+    along = along + float(np.linalg.norm(centre[0, :2]))
+    ref = np.empty(2 * R)
+    for side in (0, 1):
+        ref[side::2] = reference_edges(edge[side::2], along, cfg.width_window, cfg.width_quantile)
+    wide = widening_mask(outward, key, ref, cfg.width_margin) & (lab > cfg.width_cap)
+    wide &= np.isfinite(edge)[key]  # a walk with no road at its start is left as it is
+    if not wide.any():
+        return ll
+    lidar = ll.lidar.copy()
+    lidar[sel[wide]] = cfg.width_cap
+    pixel = point_pixel_label(traj, lidar, frame.scan.ring, (frame.height, frame.width),
+                              frame.calib.K, frame.calib.extrinsics)
+    return dataclasses.replace(ll, lidar=lidar, pixel=pixel)

@@ -1,0 +1,142 @@
+"""The road keeps its width along the trajectory: a flush yard is left to the camera
+(labeler.widening)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from roadtrace.labeler.config import ConfigError, LabelerConfig
+from roadtrace.labeler.pipeline import Autolabeler
+from roadtrace.labeler.widening import reference_edges, ring_edges, widening_mask
+
+from scans import BANK_HEIGHT, GROUND_Z, ROAD_HALF_WIDTH, Box, cast, make_frame
+
+LIDAR = ("height", "gradient")
+YARD_X = (14.0, 24.0)  # m ahead: a yard left of the road, flush with it
+YARD_Y = 12.0  # m left: the yard's far side, a bank behind it
+
+
+def yard_boxes(yard: bool = True, half_width: float = ROAD_HALF_WIDTH) -> list[Box]:
+    z0, z1 = GROUND_Z - 1.0, GROUND_Z + BANK_HEIGHT
+    right = Box((-200, -60, z0), (200, -half_width, z1))
+    if not yard:
+        return [right, Box((-200, half_width, z0), (200, 60, z1))]
+    return [right,
+            Box((-200, half_width, z0), (YARD_X[0], 60, z1)),  # the bank before the yard
+            Box((YARD_X[1], half_width, z0), (200, 60, z1)),  # and after it
+            Box((YARD_X[0], YARD_Y, z0), (YARD_X[1], 60, z1))]  # behind it
+
+
+def _label(frame, on: bool, **cfg):
+    return Autolabeler(LabelerConfig(width_continuity=on, **cfg), components=LIDAR, crf=False).label(frame)
+
+
+def _ground(frame, x0, x1, y0, y1):
+    p = frame.scan.points
+    return ((p[:, 0] > x0) & (p[:, 0] < x1) & (p[:, 1] > y0) & (p[:, 1] < y1)
+            & (np.abs(p[:, 2] - GROUND_Z) < 0.05))
+
+
+# --- pure functions -------------------------------------------------------------------
+def test_ring_edges_stop_before_the_first_point_that_is_not_road():
+    # walk 0: road, road, not road, road (past a kerb); walk 1: road all the way;
+    # walk 2: no points; walk 3: its first point is not road already
+    outward = np.array([0.5, 1.0, 2.0, 3.0, 0.4, 1.4, 2.4, 0.3, 0.9])
+    key = np.array([0, 0, 0, 0, 1, 1, 1, 3, 3])
+    label = np.array([1.0, 0.9, 0.2, 1.0, 1.0, 0.6, 0.5, 0.1, 1.0])
+    edge = ring_edges(outward, key, label, 4)
+    np.testing.assert_allclose(edge[[0, 1]], [1.0, 2.4])
+    assert np.isnan(edge[2]) and np.isnan(edge[3])
+    # NaN labels are not road either
+    e = ring_edges(np.array([0.5, 1.0, 2.0]), np.zeros(3, int), np.array([1.0, np.nan, 1.0]), 1)
+    np.testing.assert_allclose(e, [0.5])
+
+
+def test_a_short_dip_below_half_does_not_end_the_road_with_a_gap():
+    # a shaking scan: the label dips below 0.5 for 0.6 m on the other lane, then a bank
+    outward = np.arange(0.0, 9.01, 0.2)
+    label = np.where((outward > 0.55) & (outward < 1.15), 0.45, 0.7)
+    label[outward > 6.3] = 0.05
+    key = np.zeros(len(outward), int)
+    np.testing.assert_allclose(ring_edges(outward, key, label, 1), [0.4])  # gap 0: the dip
+    np.testing.assert_allclose(ring_edges(outward, key, label, 1, gap=1.0), [6.2])
+    # a dip as wide as the gap ends it; so does one that runs to the walk's end
+    label2 = np.where((outward > 0.55) & (outward < 1.75), 0.45, 0.7)
+    np.testing.assert_allclose(ring_edges(outward, key, label2, 1, gap=1.0), [0.4])
+    with pytest.raises(ValueError, match="key"):
+        ring_edges(outward[:3], np.array([1, 0, 1]), label[:3], 2)
+
+
+def test_reference_follows_the_narrow_road_past_a_yard_and_a_wide_road_everywhere():
+    along = np.arange(0.0, 60.0, 1.0)
+    edge = np.full(len(along), 3.5)
+    edge[20:30] = 12.0  # a yard 10 m long
+    ref = reference_edges(edge, along, window=30.0, quantile=0.25)
+    np.testing.assert_allclose(ref, 3.5)
+    wide = reference_edges(np.full(len(along), 8.0), along, window=30.0, quantile=0.25)
+    np.testing.assert_allclose(wide, 8.0)
+    # rings without an edge take no part; a window with none gives NaN
+    edge2 = edge.copy()
+    edge2[:40] = np.nan
+    ref2 = reference_edges(edge2, along, window=10.0, quantile=0.25)
+    assert np.isnan(ref2[:35]).all() and np.allclose(ref2[40:], 3.5)
+
+
+def test_reference_weighs_rings_by_the_road_they_stand_for_not_by_their_count():
+    # near rings lie dense (41 of them over a 10 m yard), far ones sparse (7 over 18 m of
+    # narrow road): counted per ring the yard would be the road's width
+    along = np.concatenate([np.arange(5.0, 15.01, 0.25), np.arange(17.0, 35.1, 3.0)])
+    edge = np.where(along <= 15.0, 12.0, 3.5)
+    ref = reference_edges(edge, along, window=60.0, quantile=0.25)
+    np.testing.assert_allclose(ref, 3.5)
+    unweighted = np.quantile(edge, 0.25)
+    assert unweighted == 12.0  # what a count of rings would have said
+
+
+def test_widening_mask_flags_points_past_reference_plus_margin():
+    outward = np.array([1.0, 4.4, 4.6, 9.0, 9.0])
+    key = np.array([0, 0, 0, 0, 1])
+    ref = np.array([3.5, np.nan])
+    np.testing.assert_array_equal(widening_mask(outward, key, ref, 1.0), [False, False, True, True, False])
+
+
+# --- on a scan ------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def yard():
+    f = make_frame(cast(boxes=yard_boxes()))
+    return f, _label(f, False), _label(f, True)
+
+
+def test_a_flush_yard_is_road_to_the_lidar_and_capped_with_the_rule(yard):
+    f, off, on = yard
+    pts = _ground(f, YARD_X[0] + 0.5, YARD_X[1] - 0.5, ROAD_HALF_WIDTH + 1.5, YARD_Y - 0.5)
+    known = pts & np.isfinite(off.point_labels.lidar)
+    assert known.sum() > 20
+    assert (off.point_labels.lidar[known] > 0.9).mean() > 0.9  # flush: steps 7-8 call it road
+    assert (on.point_labels.lidar[known] <= 0.5 + 1e-9).all()
+    # the pixel label follows: the yard's pixels are no longer sure road
+    yard_px = off.lidar > 0.9
+    gone = yard_px & ~(on.lidar > 0.9)
+    assert gone.sum() > 200
+
+
+def test_the_road_itself_keeps_its_label(yard):
+    f, off, on = yard
+    road = _ground(f, 0.0, 100.0, -ROAD_HALF_WIDTH + 0.3, ROAD_HALF_WIDTH - 0.3)
+    assert road.sum() > 200
+    np.testing.assert_array_equal(on.point_labels.lidar[road], off.point_labels.lidar[road])
+
+
+@pytest.mark.parametrize("half_width", [ROAD_HALF_WIDTH, 7.0])
+def test_a_road_of_constant_width_is_left_as_it_is(half_width):
+    f = make_frame(cast(boxes=yard_boxes(yard=False, half_width=half_width)))
+    off, on = _label(f, False), _label(f, True)
+    np.testing.assert_array_equal(on.point_labels.lidar, off.point_labels.lidar)
+    np.testing.assert_array_equal(on.lidar, off.lidar)
+
+
+def test_width_settings_are_checked():
+    for name, bad in (("width_window", 0.0), ("width_quantile", 1.5), ("width_cap", -0.1),
+                      ("width_margin", -1.0)):
+        with pytest.raises(ConfigError, match=name):
+            LabelerConfig(**{name: bad})
