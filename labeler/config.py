@@ -134,7 +134,7 @@ class LabelerConfig:
     width_continuity: bool = False
     width_window: float = 30.0  # m along the road
     width_quantile: float = 0.35  # of the edges in the window, weighted by road length
-    width_margin: float = 1.0  # m beyond the reference edge
+    width_margin: float = 0.5  # m beyond the reference edge
     width_cap: float = 0.5  # the lidar label there at most (0.5: neither road nor not)
     width_gap: float = 1.0  # m: a walk's road ends at a stretch of not-road at least this wide
     # Against copying the lidar's mistakes (labeler.camera.discriminant; off = as before):

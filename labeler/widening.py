@@ -16,7 +16,7 @@ stands for, give a *reference width* per ring and side: their ``width_quantile``
 the median: a widening only ever pushes edges out, so the reference follows the narrower
 stretches; not much below it, since a parked car ends a walk early too, and the open stretches
 of a parking lane between cars would read as widenings: 0.25 cost the real KITTI drive's
-kerb-to-kerb label 2.3 IoU, 0.35 nothing).  Points of a ring lying more than ``width_margin``
+kerb-to-kerb label 2.3 IoU, 0.35 at most 0.1).  Points of a ring lying more than ``width_margin``
 beyond its reference are capped at ``width_cap`` (0.5 by default: neither road nor not road,
 so the camera decides there in the fusion and learns neither a positive nor a negative from
 them).  The choices and their figures: docs/camera-tuning.md "The road keeps its width".
