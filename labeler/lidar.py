@@ -45,6 +45,7 @@ __all__ = [
     "beyond_range_cut",
     "pixel_label",
     "point_pixel_label",
+    "kept_ring_points",
     "lidar_labels",
 ]
 
@@ -475,6 +476,16 @@ class LidarLabels:
 
 
 
+def kept_ring_points(frame: Frame, traj: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+    """The points steps 7-8 label: in the field of view, on a kept ring.  Returns (indices
+    into ``frame.scan.points``, each one's kept-ring position in ``traj.ring``, 0 = nearest)."""
+    ring_pos = np.full(frame.scan.n_rings, -1, dtype=np.int64)
+    ring_pos[traj.ring] = np.arange(len(traj.ring))
+    sel = np.flatnonzero(traj.fov)
+    grp = ring_pos[frame.scan.ring[sel]]
+    return sel[grp >= 0], grp[grp >= 0]
+
+
 def lidar_labels(
     frame: Frame,
     traj: Trajectory,
@@ -503,12 +514,7 @@ def lidar_labels(
     l_g = np.full(n, np.nan)
     eps = np.zeros(len(traj.ring))
     if not traj.empty:
-        # labelled points: in the field of view, on a kept ring
-        ring_pos = np.full(frame.scan.n_rings, -1, dtype=np.int64)
-        ring_pos[traj.ring] = np.arange(len(traj.ring))
-        sel = np.flatnonzero(traj.fov)
-        grp = ring_pos[frame.scan.ring[sel]]
-        sel, grp = sel[grp >= 0], grp[grp >= 0]
+        sel, grp = kept_ring_points(frame, traj)
         p = pts[sel]
         c = traj.center
         sw.lap("7-8 select")

@@ -33,10 +33,9 @@ import dataclasses
 
 import numpy as np
 
-from .lidar import lateral_offset, ring_walk
+from .lidar import kept_ring_points, lateral_offset, ring_walk
 
 __all__ = ["ring_runs", "continuous_runs", "second_segment_gradient", "apply_second_segment"]
-
 
 
 def ring_runs(lateral: np.ndarray, z_rel: np.ndarray, l_g: np.ndarray, height_tolerance: float,
@@ -207,11 +206,7 @@ def apply_second_segment(frame, traj, ll, cfg):
 
     if "gradient" not in ll.components or traj.empty:
         return ll
-    ring_pos = np.full(frame.scan.n_rings, -1, dtype=np.int64)
-    ring_pos[traj.ring] = np.arange(len(traj.ring))
-    sel = np.flatnonzero(traj.fov)
-    grp = ring_pos[frame.scan.ring[sel]]
-    sel, grp = sel[grp >= 0], grp[grp >= 0]
+    sel, grp = kept_ring_points(frame, traj)
     new, seg, z_ref = second_segment_gradient(
         frame.scan.points[sel], grp, traj.center, traj.heading, ll.gradient[sel], ll.eps,
         cfg.gradient_label_std, cfg.segment_height_tolerance, cfg.segment_min_barrier,

@@ -29,7 +29,7 @@ import dataclasses
 
 import numpy as np
 
-from .lidar import lateral_offset, point_pixel_label, ring_walk
+from .lidar import kept_ring_points, lateral_offset, point_pixel_label, ring_walk
 
 __all__ = ["ring_edges", "reference_edges", "widening_mask", "apply_width_continuity"]
 
@@ -108,11 +108,9 @@ def apply_width_continuity(frame, traj, ll, cfg):
     if traj.empty:
         return ll
     R = len(traj.ring)
-    ring_pos = np.full(frame.scan.n_rings, -1, dtype=np.int64)
-    ring_pos[traj.ring] = np.arange(R)
-    sel = np.flatnonzero(traj.fov & np.isfinite(ll.lidar))
-    grp = ring_pos[frame.scan.ring[sel]]
-    sel, grp = sel[grp >= 0], grp[grp >= 0]
+    sel, grp = kept_ring_points(frame, traj)
+    known = np.isfinite(ll.lidar[sel])
+    sel, grp = sel[known], grp[known]
     if len(sel) == 0:
         return ll
     pts = frame.scan.points[sel]
