@@ -9,7 +9,8 @@ tests/data.  Per frame: reading it from disk (scan, rings, image, poses), the li
 (Autolabeler: trajectory, backbone, lidar, camera, fusion, CRF; frames in order so the camera
 prototype is carried), and the same at the image's own size (``features_min_height: 0``, the
 behaviour before the backbone saw small images at 384 rows), and with the default backbone
-(EfficientNet-Lite0; the KITTI params' is Lite1).  The baseline, in the same
+(EfficientNet-Lite0; the KITTI params' is Lite1), and with the road-width rule
+(``width_continuity``), whose cost on steps 7-10 is also timed alone.  The baseline, in the same
 process: the same lidar stages on bench_lidar's synthetic VLP-32C frame (0.2 deg, 1224x400),
 so the ratio says what the HDL-64E's twice-as-dense scan costs whatever the machine's load.
 """
@@ -50,6 +51,33 @@ def lidar_stages(frame, cfg, repeat: int) -> tuple[dict, float]:
         for k, v in t.items():
             stages.setdefault(k, []).append(1e3 * v)
     return {k: statistics.median(v) for k, v in stages.items()}, statistics.median(totals)
+
+
+def width_rule_cost(frames, cfg, repeat: int) -> dict:
+    """Method steps 7-10 alone (trajectories fitted once), median ms over frames x
+    ``repeat`` interleaved runs: without the road-width rule, with it as the pipeline runs it
+    (point labels capped, then one rasterisation) and with it called on its own
+    (``apply_width_continuity`` on a finished LidarLabels: the pixel label made twice)."""
+    from roadtrace.labeler.lidar import lidar_labels, with_pixel_label
+    from roadtrace.labeler.trajectory import fit_trajectory
+    from roadtrace.labeler.widening import apply_width_continuity
+
+    cfg = cfg.replace(width_continuity=True)
+    runs = {
+        "without": lambda f, t: lidar_labels(f, t, cfg),
+        "once": lambda f, t: with_pixel_label(apply_width_continuity(
+            f, t, lidar_labels(f, t, cfg, pixel=False), cfg, pixel=False), f, t),
+        "twice": lambda f, t: apply_width_continuity(f, t, lidar_labels(f, t, cfg), cfg),
+    }
+    ms: dict[str, list[float]] = {k: [] for k in runs}
+    for f in frames:
+        t = fit_trajectory(f, cfg)
+        for _ in range(repeat):
+            for k, fn in runs.items():
+                t0 = time.perf_counter()
+                fn(f, t)
+                ms[k].append(1e3 * (time.perf_counter() - t0))
+    return {k: statistics.median(v) for k, v in ms.items()}
 
 
 def main(argv=None) -> int:
@@ -107,8 +135,15 @@ def main(argv=None) -> int:
     lite0_ms, lite0_stage = whole_label(cfg.replace(features="efficientnet-lite0"))
     # the road-width rule (labeler.widening, off by default) against the params', same process
     width_ms, width_stage = whole_label(cfg.replace(width_continuity=True))
+    rule_ms = width_rule_cost(frames, cfg, max(5, args.repeat))
 
     med = statistics.median
+
+    def without_backbone(whole, stages) -> float:
+        """Median over frames of each frame's whole label less its own backbone time (the
+        difference of two medians mixes frames: the backbone's spread swamps the rest)."""
+        return med([w - b for w, b in zip(whole, stages["backbone"])])
+
     res = {
         "bench": "kitti_raw", "source": str(src), "drive": args.drive, "frames": len(frames),
         "threads": 1, "points_per_scan": med([len(f.scan) for f in frames]),
@@ -127,6 +162,9 @@ def main(argv=None) -> int:
         "lite0_whole_label_ms": med(lite0_ms),
         "width_label_stages_ms": {k: med(v) for k, v in width_stage.items()},
         "width_whole_label_ms": med(width_ms),
+        "width_rule_steps_7_10_ms": rule_ms,
+        "whole_label_without_backbone_ms": without_backbone(whole_ms, label_stage),
+        "width_whole_label_without_backbone_ms": without_backbone(width_ms, width_stage),
     }
     print(f"KITTI raw {args.drive}: {len(frames)} frames from {src}, one thread, medians per frame")
     print(f"  scan {res['points_per_scan']:.0f} points, image {res['image'][1]}x{res['image'][0]}")
@@ -152,7 +190,12 @@ def main(argv=None) -> int:
     ls = res["label_stages_ms"]
     print(f"  with width_continuity (same process): lidar stage {w['lidar']:.1f} ms against {ls['lidar']:.1f} ms "
           f"({w['lidar'] / ls['lidar']:.2f} x), whole label without the backbone "
-          f"{res['width_whole_label_ms'] - w['backbone']:.1f} ms against {res['whole_label_ms'] - ls['backbone']:.1f} ms")
+          f"{res['width_whole_label_without_backbone_ms']:.1f} ms against {res['whole_label_without_backbone_ms']:.1f} ms "
+          f"({res['width_whole_label_without_backbone_ms'] / res['whole_label_without_backbone_ms']:.2f} x; per frame, medians)")
+    r = rule_ms
+    print(f"  width_continuity on steps 7-10 alone (same process, interleaved): {r['without']:.1f} ms without, "
+          f"{r['once']:.1f} ms with it ({r['once'] / r['without']:.2f} x; one rasterisation, as the pipeline runs it), "
+          f"{r['twice']:.1f} ms called on a finished label ({r['twice'] / r['without']:.2f} x: the pixel label made twice)")
     if args.json_file:
         Path(args.json_file).write_text(json.dumps(res, indent=2))
     return 0

@@ -21,6 +21,7 @@ scanline's span of pixel centres, and the label as the triangle's affine functio
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Iterable
 
@@ -47,6 +48,7 @@ __all__ = [
     "point_pixel_label",
     "kept_ring_points",
     "lidar_labels",
+    "with_pixel_label",
 ]
 
 _TWO_PI = 2.0 * np.pi
@@ -463,7 +465,7 @@ class LidarLabels:
     gradient: np.ndarray  # (N,) l_g
     lidar: np.ndarray  # (N,) l_lidar: mean of the chosen components
     eps: np.ndarray  # (R,) adaptive gradient threshold per kept ring (traj.ring order)
-    pixel: np.ndarray  # (H, W) float32 pixel lidar label, NaN = unknown
+    pixel: np.ndarray | None  # (H, W) float32 pixel lidar label, NaN = unknown; None: not made yet
     fov: np.ndarray  # (N,) bool, finite and inside lidar_fov
     components: tuple[str, ...]
     n_nonfinite: int
@@ -493,13 +495,15 @@ def lidar_labels(
     components: Iterable[str] = LIDAR_COMPONENTS,
     method: str = "rings",
     timings: dict | None = None,
+    pixel: bool = True,
 ) -> LidarLabels:
     """Method steps 7-10 for a frame whose trajectory is ``traj`` (from fit_trajectory).
 
     ``components`` picks what the lidar label averages: ("height", "gradient") is the
     paper's l_lidar; one of them alone gives the H-only / G-only ablation.  ``method``: the
     triangulation of steps 9-10 ("rings" or "delaunay").  ``timings``: a dict that receives
-    seconds per stage, for benchmarks.
+    seconds per stage, for benchmarks.  ``pixel`` False: steps 7-8 only (``pixel`` None), for
+    rules that change the point labels before the one rasterisation, ``with_pixel_label``.
     """
     sw = _Stopwatch(timings)
     comps = parse_components(components, allowed=LIDAR_COMPONENTS)
@@ -509,7 +513,6 @@ def lidar_labels(
     n = len(pts)
     if len(traj.fov) != n:
         raise ValueError(f"traj: made for a scan of {len(traj.fov)} points, frame has {n}")
-    shape = (frame.height, frame.width)
     l_h = np.full(n, np.nan)
     l_g = np.full(n, np.nan)
     eps = np.zeros(len(traj.ring))
@@ -531,17 +534,25 @@ def lidar_labels(
         sw.lap("8 gradient")
     chosen = [{"height": l_h, "gradient": l_g}[k] for k in comps]
     l_lidar = combine_labels(chosen)
-    pixel = point_pixel_label(
-        traj, l_lidar, frame.scan.ring, shape, frame.calib.K, frame.calib.extrinsics, method
-    )
-    sw.lap("9-10 pixel")
-    return LidarLabels(
+    ll = LidarLabels(
         height=l_h,
         gradient=l_g,
         lidar=l_lidar,
         eps=eps,
-        pixel=pixel,
+        pixel=None,
         fov=traj.fov,
         components=comps,
         n_nonfinite=traj.n_nonfinite,
     )
+    if not pixel:
+        return ll
+    ll = with_pixel_label(ll, frame, traj, method)
+    sw.lap("9-10 pixel")
+    return ll
+
+
+def with_pixel_label(ll: LidarLabels, frame: Frame, traj: Trajectory, method: str = "rings") -> LidarLabels:
+    """``ll`` with its pixel label (steps 9-10) made from its lidar label ``ll.lidar``."""
+    pixel = point_pixel_label(traj, ll.lidar, frame.scan.ring, (frame.height, frame.width),
+                              frame.calib.K, frame.calib.extrinsics, method)
+    return dataclasses.replace(ll, pixel=pixel)

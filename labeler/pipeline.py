@@ -28,7 +28,7 @@ from .config import LabelerConfig
 from .crf import binary_label
 from .fusion import fuse_lidar_camera
 from .geometry import project_points
-from .lidar import LidarLabels, lidar_labels, point_pixel_label
+from .lidar import LidarLabels, lidar_labels, point_pixel_label, with_pixel_label
 from .segments import apply_second_segment
 from .widening import apply_width_continuity
 from .trajectory import Trajectory, fit_trajectory
@@ -172,12 +172,14 @@ class Autolabeler:
         return self.config.accumulate_frames > 0 and bool(self.lidar_components)
 
     def _lidar(self, frame, traj: Trajectory) -> LidarLabels:
-        ll = lidar_labels(frame, traj, self.config, components=self.lidar_components)
-        if self.config.second_segment:
-            ll = apply_second_segment(frame, traj, ll, self.config)
-        if self.config.width_continuity:
-            ll = apply_width_continuity(frame, traj, ll, self.config)
-        return ll
+        cfg = self.config
+        rules = cfg.second_segment or cfg.width_continuity  # they change point labels first
+        ll = lidar_labels(frame, traj, cfg, components=self.lidar_components, pixel=not rules)
+        if cfg.second_segment:
+            ll = apply_second_segment(frame, traj, ll, cfg, pixel=False)
+        if cfg.width_continuity:
+            ll = apply_width_continuity(frame, traj, ll, cfg, pixel=False)
+        return with_pixel_label(ll, frame, traj) if rules else ll
 
     @staticmethod
     def _key(frame) -> tuple:

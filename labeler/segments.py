@@ -198,11 +198,12 @@ def second_segment_gradient(points: np.ndarray, group: np.ndarray, centre: np.nd
     return out, seg, z_ref
 
 
-def apply_second_segment(frame, traj, ll, cfg):
+def apply_second_segment(frame, traj, ll, cfg, pixel: bool = True):
     """``ll`` (labeler.lidar.LidarLabels of ``frame``) with second segments in its gradient
-    label, its lidar label and pixel label redone; unchanged without a gradient component
-    or a trajectory."""
-    from .lidar import combine_labels, height_label, point_pixel_label
+    label, its lidar label and (``pixel``) its pixel label redone; unchanged without a
+    gradient component or a trajectory.  ``pixel`` False leaves the pixel label to the
+    caller (``lidar.with_pixel_label``, once after every rule)."""
+    from .lidar import combine_labels, height_label, with_pixel_label
 
     if "gradient" not in ll.components or traj.empty:
         return ll
@@ -224,7 +225,5 @@ def apply_second_segment(frame, traj, ll, cfg):
         l_h[on] = height_label(frame.scan.points[on, 2], 0.0, z_ref[seg], 0.0, cfg.height_label_std,
                                np.inf, cfg.height_downward_tolerance)
     chosen = [{"height": l_h, "gradient": l_g}[k] for k in ll.components]
-    lidar = combine_labels(chosen)
-    pixel = point_pixel_label(traj, lidar, frame.scan.ring, (frame.height, frame.width),
-                              frame.calib.K, frame.calib.extrinsics)
-    return dataclasses.replace(ll, height=l_h, gradient=l_g, lidar=lidar, pixel=pixel)
+    out = dataclasses.replace(ll, height=l_h, gradient=l_g, lidar=combine_labels(chosen))
+    return with_pixel_label(out, frame, traj) if pixel else out

@@ -29,7 +29,7 @@ import dataclasses
 
 import numpy as np
 
-from .lidar import kept_ring_points, lateral_offset, point_pixel_label, ring_walk
+from .lidar import kept_ring_points, lateral_offset, ring_walk, with_pixel_label
 
 __all__ = ["ring_edges", "reference_edges", "widening_mask", "apply_width_continuity"]
 
@@ -101,10 +101,11 @@ def widening_mask(outward: np.ndarray, key: np.ndarray, reference: np.ndarray,
     return np.isfinite(ref) & (np.asarray(outward, float) > ref + margin)
 
 
-def apply_width_continuity(frame, traj, ll, cfg):
+def apply_width_continuity(frame, traj, ll, cfg, pixel: bool = True):
     """``ll`` (labeler.lidar.LidarLabels of ``frame``) with the lidar label capped at
-    ``cfg.width_cap`` beyond the reference width (module docstring), its pixel label redone;
-    unchanged without a trajectory or where nothing widens."""
+    ``cfg.width_cap`` beyond the reference width (module docstring) and (``pixel``) its pixel
+    label redone; unchanged without a trajectory or where nothing widens.  ``pixel`` False
+    leaves the pixel label to the caller (``lidar.with_pixel_label``, once after every rule)."""
     if traj.empty:
         return ll
     R = len(traj.ring)
@@ -134,6 +135,5 @@ def apply_width_continuity(frame, traj, ll, cfg):
         return ll
     lidar = ll.lidar.copy()
     lidar[sel[wide]] = cfg.width_cap
-    pixel = point_pixel_label(traj, lidar, frame.scan.ring, (frame.height, frame.width),
-                              frame.calib.K, frame.calib.extrinsics)
-    return dataclasses.replace(ll, lidar=lidar, pixel=pixel)
+    out = dataclasses.replace(ll, lidar=lidar)
+    return with_pixel_label(out, frame, traj) if pixel else out

@@ -17,6 +17,7 @@ from roadtrace.labeler.lidar import (
     point_pixel_label,
     rasterize_triangles,
     ring_ladder_triangles,
+    with_pixel_label,
 )
 from roadtrace.labeler.trajectory import fit_trajectory
 
@@ -194,6 +195,24 @@ def test_stage_timings_are_reported(road):
                   "7 height", "8 gradient", "9-10 pixel"):
         assert t[stage] >= 0.0
     assert sum(t.values()) > 0
+
+
+def test_point_labels_alone_then_one_rasterisation_equal_the_whole(road):
+    frame, traj, lab = road
+    points = lidar_labels(frame, traj, CFG, pixel=False)
+    assert points.pixel is None  # steps 7-8 only: rules change point labels before 9-10
+    np.testing.assert_array_equal(points.lidar, lab.lidar)
+    whole = with_pixel_label(points, frame, traj)
+    np.testing.assert_array_equal(whole.pixel, lab.pixel)
+    # the pixel label follows the point labels it is given, not those lidar_labels made
+    x = frame.scan.points[:, 0]
+    band = np.isfinite(points.lidar) & (x > 12.0) & (x < 16.0)
+    assert band.sum() > 50
+    lowered = points.__class__(**{**points.__dict__, "lidar": np.where(band, np.minimum(points.lidar, 0.25), points.lidar)})
+    px = with_pixel_label(lowered, frame, traj).pixel
+    both = np.isfinite(px) & np.isfinite(lab.pixel)
+    assert (px[both] <= lab.pixel[both] + 1e-6).all()
+    assert (px[both] < lab.pixel[both] - 0.3).sum() > 100
 
 
 def test_delaunay_and_ring_ladder_agree_inside(road):

@@ -120,6 +120,24 @@ def test_a_flush_yard_is_road_to_the_lidar_and_capped_with_the_rule(yard):
     assert gone.sum() > 200
 
 
+def test_the_pixel_label_is_made_once_from_the_capped_points(yard):
+    from roadtrace.labeler.lidar import lidar_labels, point_pixel_label
+    from roadtrace.labeler.trajectory import fit_trajectory
+    from roadtrace.labeler.widening import apply_width_continuity
+
+    f, off, on = yard
+    traj = fit_trajectory(f, LabelerConfig())
+    np.testing.assert_array_equal(on.lidar, point_pixel_label(
+        traj, on.point_labels.lidar, f.scan.ring, (f.height, f.width), f.calib.K, f.calib.extrinsics))
+    cfg = LabelerConfig(width_continuity=True)
+    points = lidar_labels(f, traj, cfg, components=LIDAR, pixel=False)
+    capped = apply_width_continuity(f, traj, points, cfg, pixel=False)
+    assert capped.pixel is None  # left to the caller's one rasterisation
+    np.testing.assert_array_equal(capped.lidar, on.point_labels.lidar)
+    whole = apply_width_continuity(f, traj, lidar_labels(f, traj, cfg, components=LIDAR), cfg)
+    np.testing.assert_array_equal(whole.pixel, on.lidar)
+
+
 def test_the_road_itself_keeps_its_label(yard):
     f, off, on = yard
     road = _ground(f, 0.0, 100.0, -ROAD_HALF_WIDTH + 0.3, ROAD_HALF_WIDTH - 0.3)
