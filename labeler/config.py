@@ -137,6 +137,7 @@ class LabelerConfig:
     width_margin: float = 0.5  # m beyond the reference edge
     width_cap: float = 0.5  # the lidar label there at most (0.5: neither road nor not)
     width_gap: float = 1.0  # m: a walk's road ends at a stretch of not-road at least this wide
+    width_min_label: float = 0.5  # only points the lidar calls road at least this surely are capped
     # Against copying the lidar's mistakes (labeler.camera.discriminant; off = as before):
     # "appearance": lidar positives only where a trajectory-vs-negatives model calls them road
     # (score > camera_filter_margin); "both": also drop lidar negatives that look like the
@@ -278,7 +279,7 @@ _POSITIVE = {
 }
 _UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold",
                   "camera_reference_fraction", "camera_trajectory_check_below",
-                  "width_quantile", "width_cap"}
+                  "width_quantile", "width_cap", "width_min_label"}
 _NON_NEGATIVE = {
     "height_filter_threshold", "distance_filter_threshold", "occlusion_filter_pixel_threshold",
     "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",

@@ -130,6 +130,7 @@ def apply_width_continuity(frame, traj, ll, cfg, pixel: bool = True):
     for side in (0, 1):
         ref[side::2] = reference_edges(edge[side::2], along, cfg.width_window, cfg.width_quantile)
     wide = widening_mask(outward, key, ref, cfg.width_margin) & (lab > cfg.width_cap)
+    wide &= lab >= cfg.width_min_label
     wide &= np.isfinite(edge)[key]  # a walk with no road at its start is left as it is
     if not wide.any():
         return ll

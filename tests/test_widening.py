@@ -138,6 +138,17 @@ def test_the_pixel_label_is_made_once_from_the_capped_points(yard):
     np.testing.assert_array_equal(whole.pixel, on.lidar)
 
 
+def test_only_points_called_road_surely_enough_are_capped(yard):
+    f, off, on = yard
+    lo, cut = off.point_labels.lidar, 0.97
+    capped = np.isfinite(lo) & (on.point_labels.lidar < lo)
+    unsure = capped & (lo < cut)
+    assert unsure.sum() > 5 and (capped & (lo >= cut)).sum() > 20  # the yard has both
+    sure = _label(f, True, width_min_label=cut).point_labels.lidar
+    np.testing.assert_array_equal(sure[unsure], lo[unsure])  # below the threshold: kept
+    np.testing.assert_array_equal(sure[capped & (lo >= cut)], on.point_labels.lidar[capped & (lo >= cut)])
+
+
 def test_the_road_itself_keeps_its_label(yard):
     f, off, on = yard
     road = _ground(f, 0.0, 100.0, -ROAD_HALF_WIDTH + 0.3, ROAD_HALF_WIDTH - 0.3)
@@ -155,6 +166,6 @@ def test_a_road_of_constant_width_is_left_as_it_is(half_width):
 
 def test_width_settings_are_checked():
     for name, bad in (("width_window", 0.0), ("width_quantile", 1.5), ("width_cap", -0.1),
-                      ("width_margin", -1.0)):
+                      ("width_margin", -1.0), ("width_min_label", 1.2), ("width_gap", -0.5)):
         with pytest.raises(ConfigError, match=name):
             LabelerConfig(**{name: bad})
