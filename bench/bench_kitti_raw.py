@@ -10,7 +10,8 @@ tests/data.  Per frame: reading it from disk (scan, rings, image, poses), the li
 prototype is carried), and the same at the image's own size (``features_min_height: 0``, the
 behaviour before the backbone saw small images at 384 rows), and with the default backbone
 (EfficientNet-Lite0; the KITTI params' is Lite1), and with the road-width rule
-(``width_continuity``), whose cost on steps 7-10 is also timed alone.  The baseline, in the same
+(``width_continuity``, over one sweep and with ``width_history``), whose cost on steps
+7-10 is also timed alone.  The baseline, in the same
 process: the same lidar stages on bench_lidar's synthetic VLP-32C frame (0.2 deg, 1224x400),
 so the ratio says what the HDL-64E's twice-as-dense scan costs whatever the machine's load.
 """
@@ -135,6 +136,8 @@ def main(argv=None) -> int:
     lite0_ms, lite0_stage = whole_label(cfg.replace(features="efficientnet-lite0"))
     # the road-width rule (labeler.widening, off by default) against the params', same process
     width_ms, width_stage = whole_label(cfg.replace(width_continuity=True))
+    # and over the drive: the edges of the frames within 65 m before (labeler.widening)
+    hist_ms, hist_stage = whole_label(cfg.replace(width_continuity=True, width_history=65.0))
     rule_ms = width_rule_cost(frames, cfg, max(5, args.repeat))
 
     med = statistics.median
@@ -163,6 +166,8 @@ def main(argv=None) -> int:
         "width_label_stages_ms": {k: med(v) for k, v in width_stage.items()},
         "width_whole_label_ms": med(width_ms),
         "width_rule_steps_7_10_ms": rule_ms,
+        "width_history_label_stages_ms": {k: med(v) for k, v in hist_stage.items()},
+        "width_history_whole_label_without_backbone_ms": without_backbone(hist_ms, hist_stage),
         "whole_label_without_backbone_ms": without_backbone(whole_ms, label_stage),
         "width_whole_label_without_backbone_ms": without_backbone(width_ms, width_stage),
     }
@@ -192,6 +197,10 @@ def main(argv=None) -> int:
           f"({w['lidar'] / ls['lidar']:.2f} x), whole label without the backbone "
           f"{res['width_whole_label_without_backbone_ms']:.1f} ms against {res['whole_label_without_backbone_ms']:.1f} ms "
           f"({res['width_whole_label_without_backbone_ms'] / res['whole_label_without_backbone_ms']:.2f} x; per frame, medians)")
+    h = res["width_history_label_stages_ms"]
+    print(f"  with width_history 65 m as well (same process): lidar stage {h['lidar']:.1f} ms "
+          f"({h['lidar'] / w['lidar']:.2f} x the rule over one sweep), whole label without the backbone "
+          f"{res['width_history_whole_label_without_backbone_ms']:.1f} ms")
     r = rule_ms
     print(f"  width_continuity on steps 7-10 alone (same process, interleaved): {r['without']:.1f} ms without, "
           f"{r['once']:.1f} ms with it ({r['once'] / r['without']:.2f} x; one rasterisation, as the pipeline runs it), "

@@ -138,6 +138,7 @@ class LabelerConfig:
     width_cap: float = 0.5  # the lidar label there at most (0.5: neither road nor not)
     width_gap: float = 1.0  # m: a walk's road ends at a stretch of not-road at least this wide
     width_min_label: float = 0.5  # only points the lidar calls road at least this surely are capped
+    width_history: float = 0.0  # m back: earlier frames within it lend their ring edges (0: this sweep only)
     # Against copying the lidar's mistakes (labeler.camera.discriminant; off = as before):
     # "appearance": lidar positives only where a trajectory-vs-negatives model calls them road
     # (score > camera_filter_margin); "both": also drop lidar negatives that look like the
@@ -289,7 +290,7 @@ _NON_NEGATIVE = {
     "segment_height_slope", "segment_max_slope", "segment_flatness",
     "camera_side_negatives", "camera_side_negatives_alone", "camera_negative_corridor",
     "camera_negative_margin_within", "camera_height_positives_within", "width_margin",
-    "width_gap",
+    "width_gap", "width_history",
 }
 # The choices of the string settings, listed once: the modules that act on them import them.
 OCCLUSION_POLICIES = ("stop", "discard")  # trajectory

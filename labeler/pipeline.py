@@ -14,7 +14,7 @@ label as extended.
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from typing import Iterable, Sequence as _Seq
 
@@ -30,7 +30,7 @@ from .fusion import fuse_lidar_camera
 from .geometry import project_points
 from .lidar import LidarLabels, lidar_labels, point_pixel_label, with_pixel_label
 from .segments import apply_second_segment
-from .widening import apply_width_continuity
+from .widening import apply_width_continuity, pose_distance
 from .trajectory import Trajectory, fit_trajectory
 
 @dataclass
@@ -82,6 +82,13 @@ class FrameLabels:
     _ext: np.ndarray = field(default=None, repr=False)
 
 
+# The road's width over the drive: at most this many earlier sweeps are kept (a car standing
+# still keeps adding the same stretch), and they are let go a little past width_history m (a
+# sweep at the limit may still be in reach of the next frame).
+WIDTH_HISTORY_FRAMES = 200
+WIDTH_HISTORY_SLACK_M = 5.0
+
+
 class Autolabeler:
     """Label frames of a sequence in order.
 
@@ -99,6 +106,9 @@ class Autolabeler:
         self.camera = None
         self._cues: OrderedDict = OrderedDict()  # frame key -> (traj, ll, ScanLabel)
         self._frames: OrderedDict = OrderedDict()  # (id(seq), i) -> Frame, for label_at
+        # the road's width over the drive: the WidthRecords of the frames labelled before
+        self._width_past: deque = deque(maxlen=WIDTH_HISTORY_FRAMES)
+        self._width_records: OrderedDict = OrderedDict()  # frame key -> its WidthRecord
         if CAMERA in self.components:
             from .camera.label import CameraLabeler
 
@@ -111,23 +121,75 @@ class Autolabeler:
         """Forget the camera prototype: a new sequence starts."""
         self._cues.clear()
         self._frames.clear()
+        self._width_past.clear()
+        self._width_records.clear()
         if self.camera is not None:
             self.camera.reset()
+
+    @property
+    def _width_over_drive(self) -> bool:
+        return bool(self.config.width_continuity and self.config.width_history and self.lidar_components)
+
+    def _remember_width(self, frame) -> None:
+        """Frame ``frame`` is labelled: its sweep's edges join the history of the next frames
+        (those farther than width_history m from it are let go)."""
+        if self._width_over_drive:
+            rec = self._width_records.pop(self._key(frame), None)
+            if rec is not None:
+                self._width_past.append(rec)
+                far = self.config.width_history + WIDTH_HISTORY_SLACK_M
+                while pose_distance(self._width_past[0].pose, rec.pose) > far:
+                    self._width_past.popleft()
+
+    def _width_history_at(self, pose) -> tuple:
+        """The remembered sweeps whose pose lies within width_history m of ``pose``."""
+        if not self._width_over_drive:
+            return ()
+        h = self.config.width_history
+        return tuple(r for r in self._width_past if pose_distance(r.pose, pose) <= h)
 
     def warm_up(self, seq, index: int, max_back: int = 50) -> bool:
         """Load the prototype memory a sequential run would have had before frame ``index``.
 
         Walks back from ``index - 1`` to the nearest frame with enough trajectory patches and
-        takes its prototype.  Returns whether one was found.
+        takes its prototype.  Returns whether one was found.  With ``width_history`` the edges
+        of the frames before ``index`` within reach are loaded too (each frame's own: what a
+        sequential run holds; the camera's warm-up frames see those before them).
         """
-        if self.camera is None or index <= 0:
-            return False
+        records: dict = {}  # j -> WidthRecord of the frames before index within reach
+        if self._width_over_drive and index > 0:
+            here = seq[index]
+            here = np.array([here.poses.lat[0], here.poses.lon[0], 0.0])
+            reach = self.config.width_history + WIDTH_HISTORY_SLACK_M
+            for j in range(index - 1, max(-1, index - 1 - WIDTH_HISTORY_FRAMES), -1):
+                frame = seq[j]
+                if pose_distance([frame.poses.lat[0], frame.poses.lon[0]], here) > reach:
+                    break
+                self._lidar(frame, fit_trajectory(frame, self.config))
+                rec = self._width_records.pop(self._key(frame), None)
+                if rec is not None:
+                    records[j] = rec
+
+        def history_before(j: int) -> None:  # what a sequential run held before frame j
+            self._width_past.clear()
+            self._width_past.extend(records[k] for k in sorted(records) if k < j)
+
+        found = False
+        if self.camera is not None and index > 0:
+            found = self._warm_up_camera(seq, index, max_back, history_before if records else None)
+        if records:
+            history_before(index)
+        return found
+
+    def _warm_up_camera(self, seq, index: int, max_back: int, history_before) -> bool:
         cam = self.camera
         for j in range(index - 1, max(-1, index - 1 - max_back), -1):
             frame = seq[j]
             traj = fit_trajectory(frame, self.config)
             if traj.empty:
                 continue
+            if history_before is not None:
+                history_before(j)
             grid = cam.backbone.grid_shape(frame.height, frame.width)
             future = self.future_frames(seq, j) or None
             ll = self._lidar(frame, traj) if self._camera_learns_lidar else None
@@ -178,7 +240,14 @@ class Autolabeler:
         if cfg.second_segment:
             ll = apply_second_segment(frame, traj, ll, cfg, pixel=False)
         if cfg.width_continuity:
-            ll = apply_width_continuity(frame, traj, ll, cfg, pixel=False)
+            info: dict = {}
+            ll = apply_width_continuity(frame, traj, ll, cfg, pixel=False,
+                                        history=self._width_history_at(traj.pose),
+                                        info=info)
+            if self._width_over_drive and "record" in info:
+                self._width_records[self._key(frame)] = info["record"]
+                while len(self._width_records) > cfg.accumulate_frames + 4:
+                    self._width_records.popitem(last=False)
         return with_pixel_label(ll, frame, traj) if rules else ll
 
     @staticmethod
@@ -291,6 +360,7 @@ class Autolabeler:
         l_lidar = None
         if self.lidar_components:
             ll = self._cue(frame, traj)[1] if self.accumulating else self._lidar(frame, traj)
+            self._remember_width(frame)
             t["lidar"] = time.perf_counter() - t0
             self._accumulate_s = 0.0
             l_lidar = self._extended(frame, traj, ll, future)

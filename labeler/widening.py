@@ -21,17 +21,38 @@ beyond its reference are capped at ``width_cap`` (0.5 by default: neither road n
 so the camera decides there in the fusion and learns neither a positive nor a negative from
 them).  The choices and their figures: docs/camera-tuning.md "The road keeps its width".
 
+Over the drive (``width_history`` > 0, metres): a shaking sweep moves every ring at once, so
+most of its rings can read narrow together and a quantile over one sweep follows them.  The
+edges of the frames labelled before whose pose lies within ``width_history`` m of this frame's,
+moved into this frame by their poses (as accumulation moves labelled points), join each ring's
+reference where their ring centres lie within ``width_window``/2 of its centre: they were not
+shaken where this sweep shakes, and they saw the road before a yard began.  Metres, not frames:
+a 10 Hz recording and one frame every 10 m keep the same stretch of road.
+
 Loops run over rings (tens), never over points.
 """
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
 from .lidar import kept_ring_points, lateral_offset, ring_walk, with_pixel_label
 
-__all__ = ["ring_edges", "reference_edges", "widening_mask", "apply_width_continuity"]
+__all__ = ["ring_edges", "ring_weights", "reference_edges", "widening_mask", "WidthRecord",
+           "pose_distance", "past_edges", "apply_width_continuity"]
+
+
+@dataclass(frozen=True)
+class WidthRecord:
+    """What one frame's sweep says of the road's width, for the frames after it."""
+
+    pose: np.ndarray  # (3,) latitude, longitude (deg), azimuth (deg): the trajectory's step-1 pose
+    centres: np.ndarray  # (R, 2) its ring centres (x, y), its own lidar frame
+    edges: np.ndarray  # (R, 2) each ring's left and right edge (m outward; NaN: none)
+    weights: np.ndarray  # (R,) the stretch of road each ring stands for (m)
 
 
 def ring_edges(outward: np.ndarray, key: np.ndarray, label: np.ndarray, n_keys: int,
@@ -71,27 +92,76 @@ def _weighted_quantile(values: np.ndarray, weights: np.ndarray, q: float) -> flo
     return float(v[np.searchsorted(c, q * c[-1])])
 
 
-def reference_edges(edge: np.ndarray, along: np.ndarray, window: float, quantile: float) -> np.ndarray:
+def ring_weights(along: np.ndarray) -> np.ndarray:
+    """(R,) the stretch of road each ring stands for: half the gaps to its neighbours along
+    the road (``along`` increasing; near rings lie dense, far rings sparse), at least 1 mm."""
+    along = np.asarray(along, float)
+    w = np.zeros(len(along))
+    if len(along) > 1:
+        gaps = np.diff(along)
+        w[:-1] += gaps / 2
+        w[1:] += gaps / 2
+    return np.maximum(w, 1e-3)
+
+
+def reference_edges(edge: np.ndarray, along: np.ndarray, window: float, quantile: float,
+                    xy: np.ndarray | None = None, past_xy: np.ndarray | None = None,
+                    past_edge: np.ndarray | None = None, past_w: np.ndarray | None = None) -> np.ndarray:
     """Per ring (``edge`` (R,), NaN: none; ``along`` (R,) the ring centre's distance along
     the road, increasing), the ``quantile`` of the edges of the rings within ``window``/2
-    before or after it, each weighted by the stretch of road it stands for (half the gaps to
-    its neighbours: near rings lie dense, far rings sparse).  NaN where no ring has an edge."""
+    before or after it, each weighted by the stretch of road it stands for (``ring_weights``).
+    With ``xy`` (R, 2) the ring centres and ``past_xy`` (M, 2) / ``past_edge`` (M,) /
+    ``past_w`` (M,) earlier sweeps' rings in the same frame, those whose centre lies within
+    ``window``/2 of a ring's centre join its quantile with their own weights.  NaN where no
+    ring has an edge."""
     edge, along = np.asarray(edge, float), np.asarray(along, float)
     R = len(edge)
     out = np.full(R, np.nan)
     if R == 0:
         return out
-    gaps = np.diff(along)
-    w = np.zeros(R)
-    w[:-1] += gaps / 2
-    w[1:] += gaps / 2
-    w = np.maximum(w, 1e-3)
+    w = ring_weights(along)
     has = np.isfinite(edge)
+    past = past_xy is not None and len(past_xy) > 0
+    if past:
+        past_xy, past_edge, past_w = (np.asarray(a, float) for a in (past_xy, past_edge, past_w))
+        keep = np.isfinite(past_edge)
+        past_xy, past_edge, past_w = past_xy[keep], past_edge[keep], past_w[keep]
+        d = np.linalg.norm(np.asarray(xy, float)[:, None, :2] - past_xy[None, :, :2], axis=2)  # (R, M)
     for g in range(R):  # over rings
         near = has & (np.abs(along - along[g]) <= window / 2)
-        if near.any():
-            out[g] = _weighted_quantile(edge[near], w[near], quantile)
+        vals, wts = edge[near], w[near]
+        if past:
+            there = d[g] <= window / 2
+            vals, wts = np.concatenate([vals, past_edge[there]]), np.concatenate([wts, past_w[there]])
+        if len(vals):
+            out[g] = _weighted_quantile(vals, wts, quantile)
     return out
+
+
+def pose_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Planar metres between two poses (lat, lon, azimuth)."""
+    from .geometry import latlon_to_utm
+
+    e, n = latlon_to_utm(np.array([a[0], b[0]], float), np.array([a[1], b[1]], float))
+    return float(np.hypot(e[1] - e[0], n[1] - n[0]))
+
+
+def past_edges(records: Sequence[WidthRecord], pose: np.ndarray, gnss2lidar: np.ndarray):
+    """Earlier frames' ring centres moved into the frame at ``pose`` (its lidar frame, by
+    ``accumulate.relative_pose``), with their edges and weights: (xy (M, 2), edges (M, 2)
+    left / right, weights (M,))."""
+    from .accumulate import apply_planar_pose, relative_pose
+
+    xy, edges, wts = [np.zeros((0, 2))], [np.zeros((0, 2))], [np.zeros(0)]
+    for r in records:
+        if len(r.centres) == 0:
+            continue
+        T = relative_pose(np.asarray(pose, float), r.pose, gnss2lidar)
+        c = np.column_stack([r.centres, np.zeros(len(r.centres))])
+        xy.append(apply_planar_pose(T, c)[:, :2])
+        edges.append(r.edges)
+        wts.append(r.weights)
+    return np.concatenate(xy), np.concatenate(edges), np.concatenate(wts)
 
 
 def widening_mask(outward: np.ndarray, key: np.ndarray, reference: np.ndarray,
@@ -101,11 +171,14 @@ def widening_mask(outward: np.ndarray, key: np.ndarray, reference: np.ndarray,
     return np.isfinite(ref) & (np.asarray(outward, float) > ref + margin)
 
 
-def apply_width_continuity(frame, traj, ll, cfg, pixel: bool = True):
+def apply_width_continuity(frame, traj, ll, cfg, pixel: bool = True,
+                           history: Sequence[WidthRecord] = (), info: dict | None = None):
     """``ll`` (labeler.lidar.LidarLabels of ``frame``) with the lidar label capped at
     ``cfg.width_cap`` beyond the reference width (module docstring) and (``pixel``) its pixel
     label redone; unchanged without a trajectory or where nothing widens.  ``pixel`` False
-    leaves the pixel label to the caller (``lidar.with_pixel_label``, once after every rule)."""
+    leaves the pixel label to the caller (``lidar.with_pixel_label``, once after every rule).
+    ``history``: the WidthRecords of earlier frames whose edges join the reference (over the
+    drive); ``info`` (a dict) receives this frame's as ``"record"``."""
     if traj.empty:
         return ll
     R = len(traj.ring)
@@ -126,9 +199,14 @@ def apply_width_continuity(frame, traj, ll, cfg, pixel: bool = True):
     # distance along the road: the arc through the ring centres, near to far
     along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centre[:, :2], axis=0), axis=1))])
     along = along + float(np.linalg.norm(centre[0, :2]))
+    if info is not None:
+        info["record"] = WidthRecord(np.asarray(traj.pose, float), np.array(centre[:, :2], float),
+                                     edge.reshape(R, 2).copy(), ring_weights(along))
+    p_xy, p_edge, p_w = past_edges(history, traj.pose, frame.calib.gnss2lidar) if history else (None,) * 3
     ref = np.empty(2 * R)
     for side in (0, 1):
-        ref[side::2] = reference_edges(edge[side::2], along, cfg.width_window, cfg.width_quantile)
+        ref[side::2] = reference_edges(edge[side::2], along, cfg.width_window, cfg.width_quantile,
+                                       centre[:, :2], p_xy, None if p_edge is None else p_edge[:, side], p_w)
     wide = widening_mask(outward, key, ref, cfg.width_margin) & (lab > cfg.width_cap)
     wide &= lab >= cfg.width_min_label
     wide &= np.isfinite(edge)[key]  # a walk with no road at its start is left as it is

@@ -7,7 +7,8 @@ import pytest
 
 from roadtrace.labeler.config import ConfigError, LabelerConfig
 from roadtrace.labeler.pipeline import Autolabeler
-from roadtrace.labeler.widening import reference_edges, ring_edges, widening_mask
+from roadtrace.labeler.widening import (WidthRecord, past_edges, pose_distance, reference_edges,
+                                        ring_edges, ring_weights, widening_mask)
 
 from scans import BANK_HEIGHT, GROUND_Z, ROAD_HALF_WIDTH, Box, cast, make_frame
 
@@ -166,6 +167,102 @@ def test_a_road_of_constant_width_is_left_as_it_is(half_width):
 
 def test_width_settings_are_checked():
     for name, bad in (("width_window", 0.0), ("width_quantile", 1.5), ("width_cap", -0.1),
-                      ("width_margin", -1.0), ("width_min_label", 1.2), ("width_gap", -0.5)):
+                      ("width_margin", -1.0), ("width_min_label", 1.2), ("width_gap", -0.5), ("width_history", -1)):
         with pytest.raises(ConfigError, match=name):
             LabelerConfig(**{name: bad})
+
+
+# --- over the drive (width_history) ----------------------------------------------------
+def test_earlier_sweeps_join_the_reference_within_half_a_window():
+    edge = np.array([1.0, 1.0, 1.0, 1.0])  # this sweep: every ring reads narrow (a shake)
+    along = np.array([5.0, 10.0, 15.0, 20.0])
+    xy = np.column_stack([along, np.zeros(4)])
+    np.testing.assert_allclose(reference_edges(edge, along, 30.0, 0.35), 1.0)
+    # two earlier sweeps saw 5 m edges over the same stretch (weight 2.5 per 1.25 m: 26 % of
+    # the pooled weight is this sweep's, below the 0.35 quantile)
+    past_xy = np.column_stack([np.arange(0.0, 25.0, 1.25), np.zeros(20)])
+    past_w, past_edge = np.full(20, 2.5), np.full(20, 5.0)
+    np.testing.assert_allclose(reference_edges(edge, along, 30.0, 0.35, xy, past_xy, past_edge, past_w), 5.0)
+    # past rings farther than window / 2 from a ring's centre do not count
+    np.testing.assert_allclose(
+        reference_edges(edge, along, 30.0, 0.35, xy, past_xy + [60.0, 0.0], past_edge, past_w), 1.0)
+    # NaN past edges are ignored; a ring with no edge of its own takes the past's
+    lone = reference_edges(np.array([np.nan]), np.array([5.0]), 30.0, 0.35, np.array([[5.0, 0.0]]),
+                           np.array([[6.0, 0.0], [7.0, 0.0]]), np.array([np.nan, 4.0]), np.array([1.0, 1.0]))
+    np.testing.assert_allclose(lone, 4.0)
+
+
+def test_ring_weights_are_half_the_gaps_to_the_neighbours():
+    np.testing.assert_allclose(ring_weights(np.array([4.0, 6.0, 10.0, 20.0])), [1.0, 3.0, 7.0, 5.0])
+    np.testing.assert_allclose(ring_weights(np.array([7.0])), [1e-3])
+
+
+def test_past_edges_move_into_this_frame_by_the_poses():
+    from scans import GNSS2LIDAR, straight_poses
+
+    p = straight_poses()  # 0.5 m apart along lidar +x
+    pose = lambda k: np.array([p.lat[k], p.lon[k], p.azimuth[k]])  # noqa: E731
+    rec = WidthRecord(pose(0), np.array([[5.0, 0.0], [12.0, 1.0]]), np.array([[3.0, 2.0], [np.nan, 2.5]]),
+                      np.array([3.5, 7.0]))
+    xy, edges, w = past_edges([rec], pose(20), GNSS2LIDAR)  # this frame 10 m further on
+    np.testing.assert_allclose(xy, [[-5.0, 0.0], [2.0, 1.0]], atol=0.02)
+    np.testing.assert_array_equal(edges, rec.edges)
+    np.testing.assert_array_equal(w, rec.weights)
+    empty = past_edges([WidthRecord(pose(0), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))], pose(20), GNSS2LIDAR)
+    assert [len(a) for a in empty] == [0, 0, 0]
+
+
+def _drive(frames, **cfg):
+    lab = Autolabeler(LabelerConfig(width_continuity=True, **cfg), components=LIDAR, crf=False)
+    return lab, [lab.label(f) for f in frames]
+
+
+def test_the_same_sweep_twice_in_the_history_changes_nothing(yard):
+    f, _, on = yard
+    lab, out = _drive([f, f, f], width_history=30.0)
+    for o in out:  # a weighted quantile of copies is the quantile of one
+        np.testing.assert_array_equal(o.point_labels.lidar, on.point_labels.lidar)
+    assert len(lab._width_past) == 3  # all three lie within 30 m (the same place)
+    lab.reset()
+    assert len(lab._width_past) == 0
+
+
+class _Seq(list):
+    config = LabelerConfig(width_continuity=True, width_history=30.0)
+
+
+def test_warm_up_loads_the_history_a_sequential_run_holds(yard):
+    f, _, _ = yard
+    g = make_frame(cast(boxes=yard_boxes(yard=False)), name="plain")
+    seq = _Seq([f, g, f, g])
+    lab, _ = _drive(list(seq[:3]), width_history=30.0)
+    warm = Autolabeler(seq.config, components=LIDAR, crf=False)
+    warm.warm_up(seq, 3)
+    assert len(warm._width_past) == 3
+    for a, b in zip(warm._width_past, lab._width_past):  # frames 0, 1 and 2, in order
+        np.testing.assert_array_equal(a.edges, b.edges)
+        np.testing.assert_array_equal(a.centres, b.centres)
+    np.testing.assert_array_equal(warm.label(g).point_labels.lidar, lab.label(g).point_labels.lidar)
+
+
+def test_the_history_reaches_width_history_metres_back_and_lets_go_past_it():
+    from scans import straight_poses
+
+    p = straight_poses()  # 0.5 m apart along lidar +x
+
+    def rec(metres):
+        k = int(metres / 0.5)
+        return WidthRecord(np.array([p.lat[k], p.lon[k], p.azimuth[k]]), np.zeros((1, 2)),
+                           np.full((1, 2), 2.0), np.ones(1))
+
+    lab = Autolabeler(LabelerConfig(width_continuity=True, width_history=25.0), components=LIDAR, crf=False)
+    old = [rec(0.0), rec(20.0), rec(40.0)]
+    lab._width_past.extend(old)
+    here = lab._width_history_at(rec(40.0).pose)  # 20 m and 0 m away; the first 40 m
+    assert [r is o for r, o in zip(here, old[1:])] == [True, True] and len(here) == 2
+    frame = make_frame(cast(boxes=yard_boxes(yard=False)))
+    lab._width_records[lab._key(frame)] = rec(60.0)
+    lab._remember_width(frame)  # kept while within 25 + 5 m of the newest sweep
+    assert [round(pose_distance(r.pose, rec(60.0).pose)) for r in lab._width_past] == [20, 0]
+    assert Autolabeler(LabelerConfig(width_continuity=False, width_history=25.0),
+                       components=LIDAR)._width_history_at(rec(0.0).pose) == ()
