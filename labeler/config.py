@@ -139,6 +139,7 @@ class LabelerConfig:
     width_gap: float = 1.0  # m: a walk's road ends at a stretch of not-road at least this wide
     width_min_label: float = 0.5  # only points the lidar calls road at least this surely are capped
     width_history: float = 0.0  # m back: earlier frames within it lend their ring edges (0: this sweep only)
+    width_recover: float | None = None  # a not-road stretch the walk comes back from to this label is a dip
     # Against copying the lidar's mistakes (labeler.camera.discriminant; off = as before):
     # "appearance": lidar positives only where a trajectory-vs-negatives model calls them road
     # (score > camera_filter_margin); "both": also drop lidar negatives that look like the
@@ -340,6 +341,8 @@ def _validate(cfg: LabelerConfig) -> None:
                           f"about +1 on the trajectory, -1 on the negatives) or null, got {cfg.camera_height_positives}")
     if cfg.features_shade_sigma is not None and not 0 < cfg.features_shade_sigma <= 1:
         raise ConfigError(f"features_shade_sigma: must be in (0, 1] (image widths) or null, got {cfg.features_shade_sigma}")
+    if cfg.width_recover is not None and not 0.5 < cfg.width_recover <= 1:
+        raise ConfigError(f"width_recover: must be in (0.5, 1] (above the road's 0.5) or null, got {cfg.width_recover}")
     below = cfg.camera_side_negatives_lidar_below
     if below is not None and not 0 < below <= 1:
         raise ConfigError(f"camera_side_negatives_lidar_below: must be in (0, 1] or null, got {below}")

@@ -56,15 +56,17 @@ class WidthRecord:
 
 
 def ring_edges(outward: np.ndarray, key: np.ndarray, label: np.ndarray, n_keys: int,
-               gap: float = 0.0) -> np.ndarray:
+               gap: float = 0.0, recover: float | None = None) -> np.ndarray:
     """The edge of each walk: ``outward`` (n,) offset across the road, outward positive,
     ``key`` (n,) the walk (ring x side) of each point, ``label`` (n,) the lidar label, points
     in walk order within each key (outward).  Returns (n_keys,) the outward offset of the
     last road point (label >= 0.5) before the first stretch of points that are not road
     reaching at least ``gap`` metres outward to the next road point (or to the walk's end);
     ``gap`` 0: before the first point that is not road.  A shaking scan's label dips below
-    0.5 for a few decimetres on a road that goes on; a kerb or a bank ends it for good.  NaN
-    for a walk with no points or whose first point is not road."""
+    0.5 for a few decimetres on a road that goes on; a kerb or a bank ends it for good.
+    ``recover``: a stretch after which the walk comes back to a label of at least this (a
+    dip of the shake, with both cues back) does not end the road either.  NaN for a walk with
+    no points or whose first point is not road."""
     outward, label = np.asarray(outward, float), np.asarray(label, float)
     key = np.asarray(key, np.int64)
     edge = np.full(n_keys, np.nan)
@@ -80,6 +82,9 @@ def ring_edges(outward: np.ndarray, key: np.ndarray, label: np.ndarray, n_keys: 
         r = a + np.flatnonzero(road[a:b])
         between = np.diff(r) > 1  # points that are not road between two road points
         wide = between & (np.diff(outward[r]) >= gap)
+        if recover is not None and wide.any():
+            later = np.maximum.accumulate(label[a:b][::-1])[::-1]  # the most road from a point on
+            wide &= later[r[1:] - a] < recover
         j = np.flatnonzero(wide)
         edge[key[a]] = outward[r[j[0]]] if len(j) else outward[r[-1]]
     return edge
@@ -195,7 +200,7 @@ def apply_width_continuity(frame, traj, ll, cfg, pixel: bool = True,
     key = grp * 2 + right
     order = np.argsort(key * 8.0 + walk, kind="stable")
     lab = ll.lidar[sel]
-    edge = ring_edges(outward[order], key[order], lab[order], 2 * R, cfg.width_gap)
+    edge = ring_edges(outward[order], key[order], lab[order], 2 * R, cfg.width_gap, cfg.width_recover)
     # distance along the road: the arc through the ring centres, near to far
     along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centre[:, :2], axis=0), axis=1))])
     along = along + float(np.linalg.norm(centre[0, :2]))

@@ -68,6 +68,26 @@ def test_a_short_dip_below_half_does_not_end_the_road_with_a_gap():
         ring_edges(outward[:3], np.array([1, 0, 1]), label[:3], 2)
 
 
+def test_a_wide_dip_the_walk_comes_back_from_does_not_end_the_road_with_recover():
+    # a shaken ring: 1.6 m below 0.5 on the other lane, back to 0.65 before the bank at 5.3 m;
+    # past the bank the field reads 0.5 (level, stepped): that is no way back
+    outward = np.arange(0.0, 12.01, 0.1)
+    label = np.full(len(outward), 0.65)
+    label[outward < 0.9] = 1.0
+    label[(outward > 1.45) & (outward < 3.05)] = 0.1
+    label[(outward > 5.35) & (outward < 9.0)] = 0.0
+    label[outward >= 9.0] = 0.5
+    key = np.zeros(len(outward), int)
+    np.testing.assert_allclose(ring_edges(outward, key, label, 1, gap=1.0), [1.4])
+    np.testing.assert_allclose(ring_edges(outward, key, label, 1, gap=1.0, recover=0.6), [5.3])
+    np.testing.assert_allclose(ring_edges(outward, key, label, 1, gap=1.0, recover=0.7), [1.4])
+    # a kerb: the walk never comes back above the field's 0.5, so the road ends there
+    kerb = np.where(outward < 3.5, 1.0, np.where(outward < 6.0, 0.1, 0.5))
+    np.testing.assert_allclose(ring_edges(outward, key, kerb, 1, gap=1.0, recover=0.6), [3.4])
+    with pytest.raises(ConfigError, match="width_recover"):
+        LabelerConfig(width_recover=0.5)
+
+
 def test_reference_follows_the_narrow_road_past_a_yard_and_a_wide_road_everywhere():
     along = np.arange(0.0, 60.0, 1.0)
     edge = np.full(len(along), 3.5)
