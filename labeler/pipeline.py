@@ -138,15 +138,18 @@ class Autolabeler:
             if rec is not None:
                 self._width_past.append(rec)
                 far = self.config.width_history + WIDTH_HISTORY_SLACK_M
-                while pose_distance(self._width_past[0].pose, rec.pose) > far:
+                d = pose_distance(np.stack([r.pose for r in self._width_past]), rec.pose)
+                for _ in range(int(np.argmax(d <= far))):  # the oldest, up to the first within reach
                     self._width_past.popleft()
 
     def _width_history_at(self, pose) -> tuple:
         """The remembered sweeps whose pose lies within width_history m of ``pose``."""
         if not self._width_over_drive:
             return ()
-        h = self.config.width_history
-        return tuple(r for r in self._width_past if pose_distance(r.pose, pose) <= h)
+        if not self._width_past:
+            return ()
+        d = pose_distance(np.stack([r.pose for r in self._width_past]), pose)  # one UTM conversion
+        return tuple(r for r, x in zip(self._width_past, d) if x <= self.config.width_history)
 
     def warm_up(self, seq, index: int, max_back: int = 50) -> bool:
         """Load the prototype memory a sequential run would have had before frame ``index``.

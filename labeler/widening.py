@@ -143,12 +143,15 @@ def reference_edges(edge: np.ndarray, along: np.ndarray, window: float, quantile
     return out
 
 
-def pose_distance(a: np.ndarray, b: np.ndarray) -> float:
-    """Planar metres between two poses (lat, lon, azimuth)."""
+def pose_distance(a: np.ndarray, b: np.ndarray):
+    """Planar metres from pose(s) ``a`` ((2+,) or (M, 2+): lat, lon, ...) to the pose ``b``:
+    a float for one pose, (M,) for many, in one UTM conversion."""
     from .geometry import latlon_to_utm
 
-    e, n = latlon_to_utm(np.array([a[0], b[0]], float), np.array([a[1], b[1]], float))
-    return float(np.hypot(e[1] - e[0], n[1] - n[0]))
+    many = np.atleast_2d(np.asarray(a, float))
+    e, n = latlon_to_utm(np.append(many[:, 0], float(b[0])), np.append(many[:, 1], float(b[1])))
+    d = np.hypot(e[:-1] - e[-1], n[:-1] - n[-1])
+    return d if np.ndim(a) == 2 else float(d[0])
 
 
 def past_edges(records: Sequence[WidthRecord], pose: np.ndarray, gnss2lidar: np.ndarray):
