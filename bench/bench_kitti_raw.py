@@ -11,7 +11,7 @@ prototype is carried), and the same at the image's own size (``features_min_heig
 behaviour before the backbone saw small images at 384 rows), and with the default backbone
 (EfficientNet-Lite0; the KITTI params' is Lite1), and with the road-width rule
 (``width_continuity``, over one sweep and with ``width_history``), whose cost on steps
-7-10 is also timed alone.  The baseline, in the same
+7-10 is also timed alone, as is that of ``lidar_obstacle_height``.  The baseline, in the same
 process: the same lidar stages on bench_lidar's synthetic VLP-32C frame (0.2 deg, 1224x400),
 so the ratio says what the HDL-64E's twice-as-dense scan costs whatever the machine's load.
 """
@@ -29,6 +29,7 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
+import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED = REPO.parent / "shared" / "data" / "kitti-raw-2011_09_26_drive_0001" / "2011_09_26"
@@ -60,7 +61,6 @@ def width_rule_cost(frames, cfg, repeat: int) -> dict:
     (point labels capped, then one rasterisation) and with it called on its own
     (``apply_width_continuity`` on a finished LidarLabels: the pixel label made twice)."""
     from roadtrace.labeler.lidar import lidar_labels, with_pixel_label
-    from roadtrace.labeler.trajectory import fit_trajectory
     from roadtrace.labeler.widening import apply_width_continuity
 
     cfg = cfg.replace(width_continuity=True)
@@ -70,6 +70,35 @@ def width_rule_cost(frames, cfg, repeat: int) -> dict:
             f, t, lidar_labels(f, t, cfg, pixel=False), cfg, pixel=False), f, t),
         "twice": lambda f, t: apply_width_continuity(f, t, lidar_labels(f, t, cfg), cfg),
     }
+    return interleaved(frames, cfg, runs, repeat)
+
+
+def obstacle_cost(frames, cfg, repeat: int) -> dict:
+    """Method steps 7-10 alone, median ms over frames x ``repeat`` interleaved runs: without
+    and with ``lidar_obstacle_height`` 0.3 (upright obstacles' rings join the ring ladder and
+    the label is rasterised again on the frames that have them), and how many frames had
+    any."""
+    from roadtrace.labeler.lidar import lidar_labels
+
+    on = cfg.replace(lidar_obstacle_height=0.3)
+    runs = {"without": lambda f, t: lidar_labels(f, t, cfg), "with": lambda f, t: lidar_labels(f, t, on)}
+    out = interleaved(frames, cfg, runs, repeat)
+    from roadtrace.labeler.trajectory import fit_trajectory
+
+    changed = 0
+    for f in frames:
+        t = fit_trajectory(f, cfg)
+        a, b = lidar_labels(f, t, cfg).pixel, lidar_labels(f, t, on).pixel
+        changed += not np.array_equal(a, b, equal_nan=True)
+    out["frames_changed"] = changed
+    return out
+
+
+def interleaved(frames, cfg, runs: dict, repeat: int) -> dict:
+    """Median ms of each of ``runs`` (name -> fn(frame, trajectory)) over frames x ``repeat``,
+    the runs interleaved so that the machine's load falls on all alike."""
+    from roadtrace.labeler.trajectory import fit_trajectory
+
     ms: dict[str, list[float]] = {k: [] for k in runs}
     for f in frames:
         t = fit_trajectory(f, cfg)
@@ -139,6 +168,7 @@ def main(argv=None) -> int:
     # and over the drive: the edges of the frames within 65 m before (labeler.widening)
     hist_ms, hist_stage = whole_label(cfg.replace(width_continuity=True, width_history=65.0))
     rule_ms = width_rule_cost(frames, cfg, max(5, args.repeat))
+    obstacle_ms = obstacle_cost(frames, cfg, max(5, args.repeat))
 
     med = statistics.median
 
@@ -166,6 +196,7 @@ def main(argv=None) -> int:
         "width_label_stages_ms": {k: med(v) for k, v in width_stage.items()},
         "width_whole_label_ms": med(width_ms),
         "width_rule_steps_7_10_ms": rule_ms,
+        "obstacle_steps_7_10_ms": obstacle_ms,
         "width_history_label_stages_ms": {k: med(v) for k, v in hist_stage.items()},
         "width_history_whole_label_without_backbone_ms": without_backbone(hist_ms, hist_stage),
         "whole_label_without_backbone_ms": without_backbone(whole_ms, label_stage),
@@ -205,6 +236,10 @@ def main(argv=None) -> int:
     print(f"  width_continuity on steps 7-10 alone (same process, interleaved): {r['without']:.1f} ms without, "
           f"{r['once']:.1f} ms with it ({r['once'] / r['without']:.2f} x; one rasterisation, as the pipeline runs it), "
           f"{r['twice']:.1f} ms called on a finished label ({r['twice'] / r['without']:.2f} x: the pixel label made twice)")
+    o = obstacle_ms
+    print(f"  lidar_obstacle_height 0.3 on steps 7-10 alone (same process, interleaved): {o['without']:.1f} ms "
+          f"without, {o['with']:.1f} ms with it ({o['with'] / o['without']:.2f} x); it changed the pixel label "
+          f"of {o['frames_changed']} of {len(frames)} frames")
     if args.json_file:
         Path(args.json_file).write_text(json.dumps(res, indent=2))
     return 0

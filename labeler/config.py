@@ -140,6 +140,12 @@ class LabelerConfig:
     width_min_label: float = 0.5  # only points the lidar calls road at least this surely are capped
     width_history: float = 0.0  # m back: earlier frames within it lend their ring edges (0: this sweep only)
     width_recover: float | None = None  # a not-road stretch the walk comes back from to this label is a dip
+    # Upright obstacles (labeler.lidar.with_pixel_label): points on rings without a centre that
+    # stand more than lidar_obstacle_height m above the road (the kept rings' centres, by
+    # range), on an upright surface (ring-ladder triangles with no edge over
+    # lidar_obstacle_max_edge m), join the ring ladder as not road (a car ahead's face).
+    lidar_obstacle_height: float | None = None  # m; null = off
+    lidar_obstacle_max_edge: float = 1.5  # m, in 3-D
     # Against copying the lidar's mistakes (labeler.camera.discriminant; off = as before):
     # "appearance": lidar positives only where a trajectory-vs-negatives model calls them road
     # (score > camera_filter_margin); "both": also drop lidar negatives that look like the
@@ -277,7 +283,7 @@ _POSITIVE = {
     "gradient_label_std", "camera_label_std", "crf_gaussian_sxy", "camera_min_patches",
     "camera_reference_fraction", "crf_bilateral_sxy", "crf_bilateral_srgb", "features_batch_size",
     "accumulate_max_distance", "accumulate_max_gap", "segment_min_width", "segment_max_width",
-    "segment_height_tolerance", "fusion_lidar_weight", "width_window",
+    "segment_height_tolerance", "fusion_lidar_weight", "width_window", "lidar_obstacle_max_edge",
 }
 _UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold",
                   "camera_reference_fraction", "camera_trajectory_check_below",
@@ -343,6 +349,8 @@ def _validate(cfg: LabelerConfig) -> None:
         raise ConfigError(f"features_shade_sigma: must be in (0, 1] (image widths) or null, got {cfg.features_shade_sigma}")
     if cfg.width_recover is not None and not 0.5 < cfg.width_recover <= 1:
         raise ConfigError(f"width_recover: must be in (0.5, 1] (above the road's 0.5) or null, got {cfg.width_recover}")
+    if cfg.lidar_obstacle_height is not None and not cfg.lidar_obstacle_height > 0:
+        raise ConfigError(f"lidar_obstacle_height: must be > 0 (m above the road) or null, got {cfg.lidar_obstacle_height}")
     below = cfg.camera_side_negatives_lidar_below
     if below is not None and not 0 < below <= 1:
         raise ConfigError(f"camera_side_negatives_lidar_below: must be in (0, 1] or null, got {below}")

@@ -44,6 +44,8 @@ __all__ = [
     "delaunay_triangles",
     "rasterize_triangles",
     "beyond_range_cut",
+    "obstacle_points",
+    "upright_points",
     "pixel_label",
     "point_pixel_label",
     "kept_ring_points",
@@ -386,6 +388,38 @@ def beyond_range_cut(label: np.ndarray, sure: float = 0.999) -> np.ndarray:
     return out
 
 
+def obstacle_points(points: np.ndarray, centre: np.ndarray, height: float) -> np.ndarray:
+    """Which ``points`` (n, 3) stand more than ``height`` m above the road: the kept rings'
+    centres ``centre`` (R, 3, near to far) give the road's height, linear in planar range
+    between them (held past the nearest and the farthest).  Returns (n,) bool; all False
+    without centres."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    c = np.asarray(centre, dtype=np.float64).reshape(-1, 3)
+    if len(c) == 0 or len(pts) == 0:
+        return np.zeros(len(pts), dtype=bool)
+    cr = np.hypot(c[:, 0], c[:, 1])
+    order = np.argsort(cr, kind="stable")
+    road_z = np.interp(np.hypot(pts[:, 0], pts[:, 1]), cr[order], c[order, 2])
+    with np.errstate(invalid="ignore"):
+        return pts[:, 2] - road_z > height
+
+
+def upright_points(points: np.ndarray, uv: np.ndarray, ring: np.ndarray, max_edge: float) -> np.ndarray:
+    """Which of ``points`` (n, 3; pixels ``uv`` (n, 2), scan ``ring`` (n,)) belong to an
+    upright surface: a vertex of a ring-ladder triangle whose three edges are all at most
+    ``max_edge`` m long in 3-D.  An upright face's rings lie centimetres to decimetres apart,
+    the ground's metres apart, so road at a crest that stands above the kept rings' line is
+    not taken for a wall.  Returns (n,) bool."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros(len(pts), dtype=bool)
+    tri = ring_ladder_triangles(np.asarray(uv, dtype=np.float64).reshape(-1, 2), np.asarray(ring))
+    if len(tri):
+        p = pts[tri]
+        edge = np.linalg.norm(p - p[:, [1, 2, 0]], axis=2).max(axis=1)
+        out[tri[edge <= max_edge].ravel()] = True
+    return out
+
+
 def pixel_label(
     uv: np.ndarray,
     values: np.ndarray,
@@ -438,10 +472,19 @@ def point_pixel_label(
     """Pixel label of any per-point label (aligned with the scan: the lidar label, or
     l_h / l_g alone for an ablation): adds the two origin wheel points with label 1.
     Unknown everywhere for an empty trajectory."""
-    from .geometry import project_points
-
     if traj.empty:
         return np.full(shape, np.nan, dtype=np.float32)
+    _, uv, v, r = _ladder_points(traj, values, ring, K, extrinsics)
+    return pixel_label(uv, v, shape, ring=r, method=method)
+
+
+def _ladder_points(traj: Trajectory, values: np.ndarray, ring: np.ndarray, K: np.ndarray,
+                   extrinsics: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What steps 9-10 triangulate: the scan's points with a known value and a pixel, then the
+    two origin wheel points (label 1, level -1).  Returns (their scan indices, pixels, values,
+    ring levels)."""
+    from .geometry import project_points
+
     vals = np.asarray(values, dtype=np.float64)
     if vals.shape != (len(traj.uv),):
         raise ValueError(f"values: expected shape ({len(traj.uv)},) aligned with the scan, got {vals.shape}")
@@ -450,7 +493,7 @@ def point_pixel_label(
     uv = np.concatenate([traj.uv[known], o_uv])
     v = np.concatenate([vals[known], [1.0, 1.0]])
     r = np.concatenate([np.asarray(ring)[known].astype(np.int64), [-1, -1]])
-    return pixel_label(uv, v, shape, ring=r, method=method)
+    return known, uv, v, r
 
 
 # --------------------------------------------------------------------------------------
@@ -546,13 +589,64 @@ def lidar_labels(
     )
     if not pixel:
         return ll
-    ll = with_pixel_label(ll, frame, traj, method)
+    ll = with_pixel_label(ll, frame, traj, method, cfg)
     sw.lap("9-10 pixel")
     return ll
 
 
-def with_pixel_label(ll: LidarLabels, frame: Frame, traj: Trajectory, method: str = "rings") -> LidarLabels:
-    """``ll`` with its pixel label (steps 9-10) made from its lidar label ``ll.lidar``."""
-    pixel = point_pixel_label(traj, ll.lidar, frame.scan.ring, (frame.height, frame.width),
+def with_pixel_label(ll: LidarLabels, frame: Frame, traj: Trajectory, method: str = "rings",
+                     cfg: LabelerConfig | None = None) -> LidarLabels:
+    """``ll`` with its pixel label (steps 9-10) made from its lidar label ``ll.lidar``.
+
+    With ``cfg.lidar_obstacle_height`` set (off by default), upright obstacles are not road.
+    A car ahead whose rear rings lost their centre lies inside one ring-ladder strip, from the
+    road under its bumper (1) to a kept ring beyond it, and its face is interpolated as
+    road-ish.  The field of view's points that stand that high above the road
+    (:func:`obstacle_points`) on an upright surface (:func:`upright_points`) and on no kept
+    ring bring their rings into the ladder: those points at 0, the rings' other points at the
+    label interpolated where they project, and the label is rasterised again; the pixels of
+    the new triangles that have an obstacle point among their corners take it, the others
+    keep theirs.  Only points that project where the label is known take part, nothing
+    becomes known that was not, and a frame without such points keeps its label exactly.
+    The ring ladder only: with ``method="delaunay"`` the label is as without."""
+    shape = (frame.height, frame.width)
+    pixel = point_pixel_label(traj, ll.lidar, frame.scan.ring, shape,
                               frame.calib.K, frame.calib.extrinsics, method)
-    return dataclasses.replace(ll, pixel=pixel)
+    if cfg is None or cfg.lidar_obstacle_height is None or traj.empty or method != "rings":
+        return dataclasses.replace(ll, pixel=pixel)
+    ring = frame.scan.ring
+    kept = np.zeros(frame.scan.n_rings, dtype=bool)
+    kept[traj.ring] = True
+    # the points off the kept rings that project where the label is known: only they can
+    # change it (the rest would take no part in the ladder)
+    idx = np.flatnonzero(traj.fov & np.isfinite(traj.uv[:, 0]) & np.isfinite(traj.uv[:, 1]) & ~kept[ring])
+    H, W = shape
+    col = np.rint(traj.uv[idx, 0]).astype(np.int64)
+    row = np.rint(traj.uv[idx, 1]).astype(np.int64)
+    inside = np.flatnonzero((col >= 0) & (col < W) & (row >= 0) & (row < H))
+    val = pixel[row[inside], col[inside]].astype(np.float64)
+    known = np.isfinite(val)
+    idx, val = idx[inside[known]], val[known]
+    up = np.flatnonzero(obstacle_points(frame.scan.points[idx], traj.center, cfg.lidar_obstacle_height))
+    up = up[upright_points(frame.scan.points[idx[up]], traj.uv[idx[up]], ring[idx[up]],
+                           cfg.lidar_obstacle_max_edge)]
+    if len(up) == 0:
+        return dataclasses.replace(ll, pixel=pixel)
+    val[up] = 0.0
+    join = np.isin(ring[idx], np.unique(ring[idx[up]]))
+    vals = np.array(ll.lidar, dtype=np.float64, copy=True)
+    vals[idx[join]] = val[join]
+    obstacle = np.zeros(len(vals))
+    obstacle[idx[up]] = 1.0
+    known, uv, v, r = _ladder_points(traj, vals, ring, frame.calib.K, frame.calib.extrinsics)
+    # only the triangles with an obstacle point among their corners take the new label: the
+    # rest of the new rungs would only re-approximate the same interpolation
+    corner = np.concatenate([obstacle[known], [0.0, 0.0]])
+    tri = ring_ladder_triangles(uv, r)
+    tri = tri[corner[tri].max(axis=1) > 0]
+    again = rasterize_triangles(uv, v, tri, shape)
+    near = rasterize_triangles(uv, corner, tri, shape) > 0  # not on the edge facing away
+    take = near & np.isfinite(pixel) & np.isfinite(again)
+    out = pixel.copy()
+    out[take] = again[take]
+    return dataclasses.replace(ll, pixel=out)

@@ -251,7 +251,7 @@ class Autolabeler:
                 self._width_records[self._key(frame)] = info["record"]
                 while len(self._width_records) > cfg.accumulate_frames + 4:
                     self._width_records.popitem(last=False)
-        return with_pixel_label(ll, frame, traj) if rules else ll
+        return with_pixel_label(ll, frame, traj, cfg=cfg) if rules else ll
 
     @staticmethod
     def _key(frame) -> tuple:

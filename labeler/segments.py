@@ -226,4 +226,4 @@ def apply_second_segment(frame, traj, ll, cfg, pixel: bool = True):
                                np.inf, cfg.height_downward_tolerance)
     chosen = [{"height": l_h, "gradient": l_g}[k] for k in ll.components]
     out = dataclasses.replace(ll, height=l_h, gradient=l_g, lidar=combine_labels(chosen))
-    return with_pixel_label(out, frame, traj) if pixel else out
+    return with_pixel_label(out, frame, traj, cfg=cfg) if pixel else out

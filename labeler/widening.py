@@ -223,4 +223,4 @@ def apply_width_continuity(frame, traj, ll, cfg, pixel: bool = True,
     lidar = ll.lidar.copy()
     lidar[sel[wide]] = cfg.width_cap
     out = dataclasses.replace(ll, lidar=lidar)
-    return with_pixel_label(out, frame, traj) if pixel else out
+    return with_pixel_label(out, frame, traj, cfg=cfg) if pixel else out
