@@ -636,17 +636,15 @@ def with_pixel_label(ll: LidarLabels, frame: Frame, traj: Trajectory, method: st
     join = np.isin(ring[idx], np.unique(ring[idx[up]]))
     vals = np.array(ll.lidar, dtype=np.float64, copy=True)
     vals[idx[join]] = val[join]
-    obstacle = np.zeros(len(vals))
-    obstacle[idx[up]] = 1.0
+    obstacle = np.zeros(len(vals), dtype=bool)
+    obstacle[idx[up]] = True
     known, uv, v, r = _ladder_points(traj, vals, ring, frame.calib.K, frame.calib.extrinsics)
     # only the triangles with an obstacle point among their corners take the new label: the
     # rest of the new rungs would only re-approximate the same interpolation
-    corner = np.concatenate([obstacle[known], [0.0, 0.0]])
+    corner = np.concatenate([obstacle[known], [False, False]])
     tri = ring_ladder_triangles(uv, r)
-    tri = tri[corner[tri].max(axis=1) > 0]
-    again = rasterize_triangles(uv, v, tri, shape)
-    near = rasterize_triangles(uv, corner, tri, shape) > 0  # not on the edge facing away
-    take = near & np.isfinite(pixel) & np.isfinite(again)
+    again = rasterize_triangles(uv, v, tri[corner[tri].any(axis=1)], shape)
+    take = np.isfinite(pixel) & np.isfinite(again)
     out = pixel.copy()
     out[take] = again[take]
     return dataclasses.replace(ll, pixel=out)

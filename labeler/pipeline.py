@@ -144,9 +144,7 @@ class Autolabeler:
 
     def _width_history_at(self, pose) -> tuple:
         """The remembered sweeps whose pose lies within width_history m of ``pose``."""
-        if not self._width_over_drive:
-            return ()
-        if not self._width_past:
+        if not (self._width_over_drive and self._width_past):
             return ()
         d = pose_distance(np.stack([r.pose for r in self._width_past]), pose)  # one UTM conversion
         return tuple(r for r, x in zip(self._width_past, d) if x <= self.config.width_history)
