@@ -76,21 +76,25 @@ def width_rule_cost(frames, cfg, repeat: int) -> dict:
 def obstacle_cost(frames, cfg, repeat: int) -> dict:
     """Method steps 7-10 alone, median ms over frames x ``repeat`` interleaved runs: without
     and with ``lidar_obstacle_height`` 0.3 (upright obstacles' rings join the ring ladder and
-    the label is rasterised again on the frames that have them), and how many frames had
-    any."""
-    from roadtrace.labeler.lidar import lidar_labels
+    the label is rasterised again on the frames that have them), and with it plus the
+    trajectory pixels the obstacles hide from the camera (``occluded_trajectory``); how many
+    frames had any of either."""
+    from roadtrace.labeler.lidar import lidar_labels, occluded_trajectory
 
     on = cfg.replace(lidar_obstacle_height=0.3)
-    runs = {"without": lambda f, t: lidar_labels(f, t, cfg), "with": lambda f, t: lidar_labels(f, t, on)}
+    runs = {"without": lambda f, t: lidar_labels(f, t, cfg), "with": lambda f, t: lidar_labels(f, t, on),
+            "with_hidden": lambda f, t: (lidar_labels(f, t, on), occluded_trajectory(f, t, on))}
     out = interleaved(frames, cfg, runs, repeat)
     from roadtrace.labeler.trajectory import fit_trajectory
 
-    changed = 0
+    changed = hidden = 0
     for f in frames:
         t = fit_trajectory(f, cfg)
         a, b = lidar_labels(f, t, cfg).pixel, lidar_labels(f, t, on).pixel
         changed += not np.array_equal(a, b, equal_nan=True)
+        hidden += bool(occluded_trajectory(f, t, on).any())
     out["frames_changed"] = changed
+    out["frames_hidden"] = hidden
     return out
 
 
@@ -239,7 +243,8 @@ def main(argv=None) -> int:
     o = obstacle_ms
     print(f"  lidar_obstacle_height 0.3 on steps 7-10 alone (same process, interleaved): {o['without']:.1f} ms "
           f"without, {o['with']:.1f} ms with it ({o['with'] / o['without']:.2f} x); it changed the pixel label "
-          f"of {o['frames_changed']} of {len(frames)} frames")
+          f"of {o['frames_changed']} of {len(frames)} frames; with the trajectory it hides from the camera "
+          f"{o['with_hidden']:.1f} ms ({o['with_hidden'] / o['without']:.2f} x; {o['frames_hidden']} frames hid any)")
     if args.json_file:
         Path(args.json_file).write_text(json.dumps(res, indent=2))
     return 0

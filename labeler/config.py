@@ -143,7 +143,9 @@ class LabelerConfig:
     # Upright obstacles (labeler.lidar.with_pixel_label): points on rings without a centre that
     # stand more than lidar_obstacle_height m above the road (the kept rings' centres, by
     # range), on an upright surface (ring-ladder triangles with no edge over
-    # lidar_obstacle_max_edge m), join the ring ladder as not road (a car ahead's face).
+    # lidar_obstacle_max_edge m), join the ring ladder as not road (a car ahead's face); those
+    # standing on the trajectory hide its pixels from the camera, which does not learn them as
+    # road (labeler.lidar.occluded_trajectory).
     lidar_obstacle_height: float | None = None  # m; null = off
     lidar_obstacle_max_edge: float = 1.5  # m, in 3-D
     # Against copying the lidar's mistakes (labeler.camera.discriminant; off = as before):

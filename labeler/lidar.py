@@ -25,6 +25,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Iterable
 
+import cv2
 import numpy as np
 
 from roadtrace.core.components import LIDAR_COMPONENTS, parse_components
@@ -388,20 +389,26 @@ def beyond_range_cut(label: np.ndarray, sure: float = 0.999) -> np.ndarray:
     return out
 
 
-def obstacle_points(points: np.ndarray, centre: np.ndarray, height: float) -> np.ndarray:
-    """Which ``points`` (n, 3) stand more than ``height`` m above the road: the kept rings'
-    centres ``centre`` (R, 3, near to far) give the road's height, linear in planar range
-    between them (held past the nearest and the farthest).  Returns (n,) bool; all False
-    without centres."""
+def road_height(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """The road's height (n,) under ``points`` (n, 3): the kept rings' centres ``centre``
+    (R, 3, near to far), linear in planar range between them (held past the nearest and the
+    farthest).  NaN without centres."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     c = np.asarray(centre, dtype=np.float64).reshape(-1, 3)
-    if len(c) == 0 or len(pts) == 0:
-        return np.zeros(len(pts), dtype=bool)
+    if len(c) == 0:
+        return np.full(len(pts), np.nan)
     cr = np.hypot(c[:, 0], c[:, 1])
     order = np.argsort(cr, kind="stable")
-    road_z = np.interp(np.hypot(pts[:, 0], pts[:, 1]), cr[order], c[order, 2])
+    return np.interp(np.hypot(pts[:, 0], pts[:, 1]), cr[order], c[order, 2])
+
+
+def obstacle_points(points: np.ndarray, centre: np.ndarray, height: float) -> np.ndarray:
+    """Which ``points`` (n, 3) stand more than ``height`` m above the road
+    (:func:`road_height` of the kept rings' centres ``centre``).  Returns (n,) bool; all
+    False without centres."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     with np.errstate(invalid="ignore"):
-        return pts[:, 2] - road_z > height
+        return pts[:, 2] - road_height(pts, centre) > height
 
 
 def upright_points(points: np.ndarray, uv: np.ndarray, ring: np.ndarray, max_edge: float) -> np.ndarray:
@@ -418,6 +425,35 @@ def upright_points(points: np.ndarray, uv: np.ndarray, ring: np.ndarray, max_edg
         edge = np.linalg.norm(p - p[:, [1, 2, 0]], axis=2).max(axis=1)
         out[tri[edge <= max_edge].ravel()] = True
     return out
+
+
+def obstacle_face(points: np.ndarray, ring: np.ndarray, centre: np.ndarray, max_edge: float,
+                  K: np.ndarray, extrinsics: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool: the pixels an upright obstacle covers, from the ground up.
+
+    ``points`` (n, 3) on scan rings ``ring`` (n,) are the obstacle's points (see
+    :func:`obstacle_points`); each gets a foot, the road under it (:func:`road_height` of the
+    kept centres ``centre``), as one more ring below the lowest, so the strip from the ground
+    to the lowest ring on the obstacle is covered too.  Their ring ladder's triangles whose
+    3-D edges are all at most ``max_edge`` m are filled: an upright face (its rings lie
+    centimetres to decimetres apart), and a foot only under a point at most ``max_edge``
+    above the road (a car's back, not a bridge deck).  Fewer than three points: no pixel."""
+    from .geometry import project_points
+
+    H, W = int(shape[0]), int(shape[1])
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) < 3 or len(centre) == 0:
+        return np.zeros((H, W), dtype=bool)
+    r = np.asarray(ring, dtype=np.int64).reshape(-1)
+    feet = np.column_stack([pts[:, :2], road_height(pts, centre)])
+    p = np.concatenate([pts, feet])
+    q, _ = project_points(p, K, extrinsics)
+    tri = ring_ladder_triangles(q, np.concatenate([r, np.full(len(r), r.min() - 1)]))
+    if len(tri) == 0:
+        return np.zeros((H, W), dtype=bool)
+    edge = np.linalg.norm(p[tri] - p[tri][:, [1, 2, 0]], axis=2).max(axis=1)
+    face = rasterize_triangles(q, np.ones(len(q)), tri[edge <= max_edge], (H, W))
+    return np.isfinite(face)
 
 
 def pixel_label(
@@ -594,6 +630,53 @@ def lidar_labels(
     return ll
 
 
+def _off_kept_points(frame: Frame, traj: Trajectory) -> np.ndarray:
+    """Indices of the field of view's points with a pixel that lie on no kept ring."""
+    kept = np.zeros(frame.scan.n_rings, dtype=bool)
+    kept[traj.ring] = True
+    return np.flatnonzero(traj.fov & np.isfinite(traj.uv[:, 0]) & np.isfinite(traj.uv[:, 1])
+                          & ~kept[frame.scan.ring])
+
+
+def occluded_trajectory(frame: Frame, traj: Trajectory, cfg: LabelerConfig, margin: int = 3) -> np.ndarray:
+    """(H, W) bool: the pixels of the trajectory mask that an upright obstacle hides.
+
+    The trajectory polygon is drawn from the wheels to the farthest kept ring; a car ahead
+    in the lane between them stands inside it in the image, and the camera would learn its
+    patches as the driven surface.  The field of view's points off the kept rings that stand
+    more than ``cfg.lidar_obstacle_height`` above the road (:func:`obstacle_points`) with
+    their foot (the road under them) within ``margin`` pixels of the mask, i.e. standing on
+    the trajectory, give :func:`obstacle_face`; the mask's pixels within ``margin`` of it
+    are returned.  Off (``lidar_obstacle_height`` null), or an empty trajectory: none."""
+    from .geometry import project_points
+
+    shape = (frame.height, frame.width)
+    none = np.zeros(shape, dtype=bool)
+    if cfg.lidar_obstacle_height is None or traj.empty or not traj.mask.any():
+        return none
+    ring = frame.scan.ring
+    idx = _off_kept_points(frame, traj)
+    pts = frame.scan.points[idx]
+    up = obstacle_points(pts, traj.center, cfg.lidar_obstacle_height)
+    idx, pts = idx[up], pts[up]
+    if len(idx) < 3:
+        return none
+    feet = np.column_stack([pts[:, :2], road_height(pts, traj.center)])
+    fuv, _ = project_points(feet, frame.calib.K, frame.calib.extrinsics)
+    k = np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)
+    near = cv2.dilate(traj.mask.astype(np.uint8), k).astype(bool)
+    col, row = np.rint(np.nan_to_num(fuv[:, 0], nan=-1)), np.rint(np.nan_to_num(fuv[:, 1], nan=-1))
+    inside = (col >= 0) & (col < shape[1]) & (row >= 0) & (row < shape[0])
+    on = np.zeros(len(idx), dtype=bool)
+    on[inside] = near[row[inside].astype(np.int64), col[inside].astype(np.int64)]
+    idx = idx[on]
+    face = obstacle_face(frame.scan.points[idx], ring[idx], traj.center, cfg.lidar_obstacle_max_edge,
+                         frame.calib.K, frame.calib.extrinsics, shape)
+    if not face.any():
+        return none
+    return traj.mask & cv2.dilate(face.astype(np.uint8), k).astype(bool)
+
+
 def with_pixel_label(ll: LidarLabels, frame: Frame, traj: Trajectory, method: str = "rings",
                      cfg: LabelerConfig | None = None) -> LidarLabels:
     """``ll`` with its pixel label (steps 9-10) made from its lidar label ``ll.lidar``.
@@ -615,11 +698,9 @@ def with_pixel_label(ll: LidarLabels, frame: Frame, traj: Trajectory, method: st
     if cfg is None or cfg.lidar_obstacle_height is None or traj.empty or method != "rings":
         return dataclasses.replace(ll, pixel=pixel)
     ring = frame.scan.ring
-    kept = np.zeros(frame.scan.n_rings, dtype=bool)
-    kept[traj.ring] = True
     # the points off the kept rings that project where the label is known: only they can
     # change it (the rest would take no part in the ladder)
-    idx = np.flatnonzero(traj.fov & np.isfinite(traj.uv[:, 0]) & np.isfinite(traj.uv[:, 1]) & ~kept[ring])
+    idx = _off_kept_points(frame, traj)
     H, W = shape
     col = np.rint(traj.uv[idx, 0]).astype(np.int64)
     row = np.rint(traj.uv[idx, 1]).astype(np.int64)

@@ -28,7 +28,7 @@ from .config import LabelerConfig
 from .crf import binary_label
 from .fusion import fuse_lidar_camera
 from .geometry import project_points
-from .lidar import LidarLabels, lidar_labels, point_pixel_label, with_pixel_label
+from .lidar import LidarLabels, lidar_labels, occluded_trajectory, point_pixel_label, with_pixel_label
 from .segments import apply_second_segment
 from .widening import apply_width_continuity, pose_distance
 from .trajectory import Trajectory, fit_trajectory
@@ -195,11 +195,12 @@ class Autolabeler:
             future = self.future_frames(seq, j) or None
             ll = self._lidar(frame, traj) if self._camera_learns_lidar else None
             lidar = self._camera_lidar(frame, traj, ll, future)
-            if cam.enough_reference(traj.mask, grid, lidar):
+            hidden = self._hidden_trajectory(frame, traj)
+            if cam.enough_reference(traj.mask, grid, lidar, hidden):
                 feats = cam.backbone.features(frame.image[None])[0]
                 height = self._height_pixel(frame, traj, ll, lidar)
                 cam.label_from_features(feats, traj.mask, (frame.height, frame.width), lidar=lidar,
-                                        height=height)
+                                        height=height, hidden=hidden)
                 return True
         return False
 
@@ -218,6 +219,14 @@ class Autolabeler:
         if ll is None:
             ll = self._lidar(frame, traj)
         return self._extended(frame, traj, ll, future)
+
+    def _hidden_trajectory(self, frame, traj: Trajectory) -> np.ndarray | None:
+        """The trajectory's pixels an upright obstacle hides (a car ahead in the lane), which
+        the camera does not learn as the driven surface, when ``lidar_obstacle_height`` is set
+        (:func:`~roadtrace.labeler.lidar.occluded_trajectory`); else None."""
+        if self.config.lidar_obstacle_height is None:
+            return None
+        return occluded_trajectory(frame, traj, self.config)
 
     def _height_pixel(self, frame, traj: Trajectory, ll: LidarLabels | None, lidar) -> np.ndarray | None:
         """The pixel label of the height cue alone, for ``camera_height_positives``: only when
@@ -375,7 +384,8 @@ class Autolabeler:
             lidar = l_lidar if self._camera_learns_lidar else None
             height = self._height_pixel(frame, traj, ll, lidar)
             cl = self.camera.label_from_features(feats, traj.mask, (frame.height, frame.width),
-                                                 lidar=lidar, height=height)
+                                                 lidar=lidar, height=height,
+                                                 hidden=self._hidden_trajectory(frame, traj))
             l_cam, source = cl.label, cl.source
             t["camera"] = time.perf_counter() - t0
         t0 = time.perf_counter()

@@ -59,6 +59,7 @@ from .prototype import (
     CameraLabelError,
     PrototypeMemory,
     min_feats_for_grid,
+    patch_fraction,
     reference_need,
     trajectory_patches,
 )
@@ -275,12 +276,16 @@ class CameraLabeler:
     def label_from_features(self, features: np.ndarray, trajectory_mask: np.ndarray,
                             image_shape: tuple[int, int] | None = None,
                             lidar: np.ndarray | None = None,
-                            height: np.ndarray | None = None) -> CameraLabel:
+                            height: np.ndarray | None = None,
+                            hidden: np.ndarray | None = None) -> CameraLabel:
         """One frame from its (h, w, D) features; updates the reference memory.
 
         ``lidar``: the frame's (H, W) lidar pixel label (NaN = unknown), used by the
         ``discriminant`` scoring (ignored by the others).  ``height``: the (H, W) pixel label
-        of the height cue alone, used only with ``camera_height_positives``.
+        of the height cue alone, used only with ``camera_height_positives``.  ``hidden``:
+        (H, W) bool, the trajectory's pixels an obstacle hides (a car ahead in the lane): the
+        patches touching them are not learnt as the driven surface, while the trajectory's
+        extent (where the side negatives and the corridor lie) stays the whole mask's.
         """
         f = np.asarray(features, np.float32)
         if f.ndim != 3:
@@ -299,10 +304,11 @@ class CameraLabeler:
             raise CameraLabelError(f"height: shape {np.shape(height)} differs from the image {shape}")
         grid = f.shape[:2]
         traj = trajectory_patches(mask.astype(bool), grid, self.min_patch_fraction)
+        hid = self._hidden(hidden, grid, shape)
         need = self._need(grid)
         if self.scoring == "discriminant":
-            return self._discriminant(f, traj, need, shape, lidar, height)
-        ref, source, n = self.memory.update(f, traj, min_feats=need)
+            return self._discriminant(f, traj, need, shape, lidar, height, hid)
+        ref, source, n = self.memory.update(f, traj if hid is None else traj & ~hid, min_feats=need)
         if ref is None:
             return self._unknown(grid, shape, traj, source, n, need)
         C, lp = camera_patch_label(f, ref, self.config.camera_label_std, self.scoring, self.knn_k)
@@ -310,26 +316,45 @@ class CameraLabeler:
                            source, n, need)
 
     def enough_reference(self, trajectory_mask: np.ndarray, grid: tuple[int, int],
-                         lidar: np.ndarray | None = None) -> bool:
+                         lidar: np.ndarray | None = None, hidden: np.ndarray | None = None) -> bool:
         """Whether a frame would give a new reference (the 200-rule), without its features."""
-        traj = trajectory_patches(np.asarray(trajectory_mask, bool), grid, self.min_patch_fraction)
+        mask = np.asarray(trajectory_mask, bool)
+        traj = trajectory_patches(mask, grid, self.min_patch_fraction)
+        hid = self._hidden(hidden, grid, mask.shape)
         need = max(self._need(grid), 1)
         if self.scoring != "discriminant":
-            return int(traj.sum()) >= need
-        pos, neg = self._samples(traj, grid, lidar)
+            return int((traj if hid is None else traj & ~hid).sum()) >= need
+        pos, neg = self._samples(traj, grid, lidar, hidden=hid)
         return int(pos.sum()) >= need and int(neg.sum()) >= need
 
-    def _samples(self, traj, grid, lidar, features=None, height=None) -> tuple[np.ndarray, np.ndarray]:
+    @staticmethod
+    def _hidden(hidden, grid, shape) -> np.ndarray | None:
+        """(h, w) bool: the patches touching a hidden trajectory pixel; None when none is."""
+        if hidden is None:
+            return None
+        if np.shape(hidden) != tuple(shape):
+            raise CameraLabelError(f"hidden: shape {np.shape(hidden)} differs from the image {tuple(shape)}")
+        h = np.asarray(hidden, bool)
+        return patch_fraction(h, grid) > 0 if h.any() else None
+
+    def _samples(self, traj, grid, lidar, features=None, height=None,
+                 hidden=None) -> tuple[np.ndarray, np.ndarray]:
         """(positive, negative) patch masks of one frame (``features``: for the filters;
         ``height``: the (H, W) pixel label of the height cue alone, for
-        ``camera_height_positives``)."""
+        ``camera_height_positives``; ``hidden``: (h, w) bool patches not learnt as road, the
+        trajectory's extent kept for the side negatives and the corridor)."""
         c = self.config
         lp = None if lidar is None or c.camera_negatives == "top" else lidar_patch_label(lidar, grid)
+        extent = traj
+        if hidden is not None:
+            traj = traj & ~hidden
         pos, neg = training_patches(traj, lp, c.camera_positive_threshold, c.camera_negative_threshold,
                                     c.camera_negative_top_rows, c.camera_negatives)
+        if hidden is not None:
+            pos &= ~hidden
         k = c.camera_side_negatives if lp is not None else max(c.camera_side_negatives,
                                                                 c.camera_side_negatives_alone)
-        side = side_negatives(traj, k)
+        side = side_negatives(extent, k)
         below = self.side_lidar_below
         if lp is not None and below is not None:
             with np.errstate(invalid="ignore"):  # NaN (unknown) compares False: stays a side negative
@@ -358,10 +383,10 @@ class CameraLabeler:
         by_lidar = neg & ~given
         kept = by_lidar
         if c.camera_negative_corridor > 0:
-            kept = kept & ~trajectory_corridor(traj, c.camera_negative_corridor)
+            kept = kept & ~trajectory_corridor(extent, c.camera_negative_corridor)
         if features is not None and margin is not None:
-            clean = (top | side_negatives(traj, max(k, c.camera_side_negatives_alone))) & ~pos
-            within = (trajectory_corridor(traj, c.camera_negative_margin_within)
+            clean = (top | side_negatives(extent, max(k, c.camera_side_negatives_alone))) & ~pos
+            within = (trajectory_corridor(extent, c.camera_negative_margin_within)
                       if c.camera_negative_margin_within > 0 else np.ones_like(kept))
             kept = (kept & ~within) | lidar_negative_filter(
                 features, traj, kept & within, clean, c.camera_ridge, margin,
@@ -369,15 +394,15 @@ class CameraLabeler:
         neg = (neg & ~by_lidar) | kept
         return pos, neg
 
-    def _discriminant(self, f, traj, need, shape, lidar, height=None) -> CameraLabel:
+    def _discriminant(self, f, traj, need, shape, lidar, height=None, hidden=None) -> CameraLabel:
         grid = f.shape[:2]
-        pos, neg = self._samples(traj, grid, lidar, f, height)
+        pos, neg = self._samples(traj, grid, lidar, f, height, hidden)
         n = int(pos.sum())
         check = lidar is not None and self.config.camera_trajectory_check
         if n >= max(need, 1) and int(neg.sum()) >= max(need, 1):
             self.model = fit_discriminant(f, pos, neg, self.config.camera_ridge)
             self.model_n = n
-            self.check_model = self._fit_trajectory_alone(f, traj) if check else None
+            self.check_model = self._fit_trajectory_alone(f, traj, hidden) if check else None
             source = "current"
         elif self.model is not None:
             source = "memory"
@@ -391,13 +416,13 @@ class CameraLabeler:
         return CameraLabel(upsample_patch_label(lp_cam, shape), lp_cam, s.astype(np.float32),
                            traj, source, int(traj.sum()), need, n)
 
-    def _fit_trajectory_alone(self, f, traj) -> np.ndarray | None:
+    def _fit_trajectory_alone(self, f, traj, hidden=None) -> np.ndarray | None:
         """The model taught by the trajectory alone (the C row's samples: the trajectory
         against the top rows and the far sides) on the frame the main model is fitted on, or
         None when it has fewer than ``camera_min_patches`` of either.  Fitted and remembered
         with the main model, never on its own: what a chunk's warm-up reloads (the main
         model's frame) is then all the check needs."""
-        pos, neg = self._samples(traj, f.shape[:2], None)
+        pos, neg = self._samples(traj, f.shape[:2], None, hidden=hidden)
         need = max(self.config.camera_min_patches, 1)
         if int(pos.sum()) < need or int(neg.sum()) < need:
             return None
