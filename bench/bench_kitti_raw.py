@@ -171,6 +171,8 @@ def main(argv=None) -> int:
     width_ms, width_stage = whole_label(cfg.replace(width_continuity=True))
     # and over the drive: the edges of the frames within 65 m before (labeler.widening)
     hist_ms, hist_stage = whole_label(cfg.replace(width_continuity=True, width_history=65.0))
+    # the camera's memory (off by default): three frames' samples more in the ridge fit
+    memory_ms, memory_stage = whole_label(cfg.replace(camera_memory=3, camera_memory_weight=0.5))
     rule_ms = width_rule_cost(frames, cfg, max(5, args.repeat))
     obstacle_ms = obstacle_cost(frames, cfg, max(5, args.repeat))
 
@@ -205,6 +207,8 @@ def main(argv=None) -> int:
         "width_history_whole_label_without_backbone_ms": without_backbone(hist_ms, hist_stage),
         "whole_label_without_backbone_ms": without_backbone(whole_ms, label_stage),
         "width_whole_label_without_backbone_ms": without_backbone(width_ms, width_stage),
+        "memory_label_stages_ms": {k: med(v) for k, v in memory_stage.items()},
+        "memory_whole_label_without_backbone_ms": without_backbone(memory_ms, memory_stage),
     }
     print(f"KITTI raw {args.drive}: {len(frames)} frames from {src}, one thread, medians per frame")
     print(f"  scan {res['points_per_scan']:.0f} points, image {res['image'][1]}x{res['image'][0]}")
@@ -240,6 +244,11 @@ def main(argv=None) -> int:
     print(f"  width_continuity on steps 7-10 alone (same process, interleaved): {r['without']:.1f} ms without, "
           f"{r['once']:.1f} ms with it ({r['once'] / r['without']:.2f} x; one rasterisation, as the pipeline runs it), "
           f"{r['twice']:.1f} ms called on a finished label ({r['twice'] / r['without']:.2f} x: the pixel label made twice)")
+    m = res["memory_label_stages_ms"]
+    print(f"  with camera_memory 3, weight 0.5 (same process): camera stage {m['camera']:.1f} ms against {ls['camera']:.1f} ms "
+          f"({m['camera'] / ls['camera']:.2f} x), whole label without the backbone "
+          f"{res['memory_whole_label_without_backbone_ms']:.1f} ms against {res['whole_label_without_backbone_ms']:.1f} ms "
+          f"({res['memory_whole_label_without_backbone_ms'] / res['whole_label_without_backbone_ms']:.2f} x)")
     o = obstacle_ms
     print(f"  lidar_obstacle_height 0.3 on steps 7-10 alone (same process, interleaved): {o['without']:.1f} ms "
           f"without, {o['with']:.1f} ms with it ({o['with'] / o['without']:.2f} x); it changed the pixel label "

@@ -219,6 +219,13 @@ class LabelerConfig:
     # The check lowers only where the trajectory-taught label is below this (1: wherever it is
     # lower than the lidar-taught one; 0.5: only where it calls the patch non-road).
     camera_trajectory_check_below: float = 1.0
+    # The camera's memory (labeler.camera.label, the discriminant; beyond the paper, 0 = each
+    # frame's model from its own samples): the model also learns from the samples of the
+    # camera_memory frames it was last fitted on, a frame k fits back weighted
+    # camera_memory_weight ** k, each class balanced over the weights.  One frame's odd
+    # samples (a car in the trajectory, a lidar positive that is shoulder) weigh less.
+    camera_memory: int = 0
+    camera_memory_weight: float = 1.0
     # --- 12. fusion --------------------------------------------------------------------------
     # "mean" (paper) | "confidence" (the lidar weighs |2 l - 1| against the camera's 0.5) |
     # "camera-confidence" (the camera weighs 2 |2 l_cam - 1| + 0.1 against the lidar's
@@ -286,6 +293,7 @@ _POSITIVE = {
     "camera_reference_fraction", "crf_bilateral_sxy", "crf_bilateral_srgb", "features_batch_size",
     "accumulate_max_distance", "accumulate_max_gap", "segment_min_width", "segment_max_width",
     "segment_height_tolerance", "fusion_lidar_weight", "width_window", "lidar_obstacle_max_edge",
+    "camera_memory_weight",
 }
 _UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold",
                   "camera_reference_fraction", "camera_trajectory_check_below",
@@ -293,7 +301,7 @@ _UNIT_INTERVAL = {"camera_positive_threshold", "camera_negative_threshold",
 _NON_NEGATIVE = {
     "height_filter_threshold", "distance_filter_threshold", "occlusion_filter_pixel_threshold",
     "min_refrence_feats", "crf_iterations", "crf_gaussian_compat", "crf_bilateral_compat",
-    "crop_start", "camera_ridge", "min_trajectory_length", "accumulate_frames",
+    "crop_start", "camera_ridge", "min_trajectory_length", "accumulate_frames", "camera_memory",
     "accumulate_occlusion_margin", "accumulate_occlusion_pixels",
     "segment_min_barrier", "segment_max_barrier_width", "segment_min_rings",
     "segment_height_slope", "segment_max_slope", "segment_flatness",
@@ -351,6 +359,8 @@ def _validate(cfg: LabelerConfig) -> None:
         raise ConfigError(f"features_shade_sigma: must be in (0, 1] (image widths) or null, got {cfg.features_shade_sigma}")
     if cfg.width_recover is not None and not 0.5 < cfg.width_recover <= 1:
         raise ConfigError(f"width_recover: must be in (0.5, 1] (above the road's 0.5) or null, got {cfg.width_recover}")
+    if cfg.camera_memory_weight > 1:
+        raise ConfigError(f"camera_memory_weight: must be in (0, 1] (a frame fitted before weighs no more than this one), got {cfg.camera_memory_weight}")
     if cfg.lidar_obstacle_height is not None and not cfg.lidar_obstacle_height > 0:
         raise ConfigError(f"lidar_obstacle_height: must be > 0 (m above the road) or null, got {cfg.lidar_obstacle_height}")
     below = cfg.camera_side_negatives_lidar_below

@@ -183,7 +183,12 @@ class Autolabeler:
         return found
 
     def _warm_up_camera(self, seq, index: int, max_back: int, history_before) -> bool:
+        """The camera as a sequential run left it before ``index``: the last frame it was
+        fitted on, and the ``camera_memory`` such frames before that one (replayed in order),
+        found within ``max_back`` frames."""
         cam = self.camera
+        want = 1 + (cam.config.camera_memory if cam.scoring == "discriminant" else 0)
+        found = []  # latest first: (frame, trajectory, lidar cues, lidar label, hidden)
         for j in range(index - 1, max(-1, index - 1 - max_back), -1):
             frame = seq[j]
             traj = fit_trajectory(frame, self.config)
@@ -197,12 +202,15 @@ class Autolabeler:
             lidar = self._camera_lidar(frame, traj, ll, future)
             hidden = self._hidden_trajectory(frame, traj)
             if cam.enough_reference(traj.mask, grid, lidar, hidden):
-                feats = cam.backbone.features(frame.image[None])[0]
-                height = self._height_pixel(frame, traj, ll, lidar)
-                cam.label_from_features(feats, traj.mask, (frame.height, frame.width), lidar=lidar,
-                                        height=height, hidden=hidden)
-                return True
-        return False
+                found.append((frame, traj, ll, lidar, hidden))
+                if len(found) == want:
+                    break
+        for frame, traj, ll, lidar, hidden in reversed(found):
+            feats = cam.backbone.features(frame.image[None])[0]
+            height = self._height_pixel(frame, traj, ll, lidar)
+            cam.label_from_features(feats, traj.mask, (frame.height, frame.width), lidar=lidar,
+                                    height=height, hidden=hidden)
+        return bool(found)
 
     @property
     def _camera_learns_lidar(self) -> bool:

@@ -599,6 +599,61 @@ def test_ridge_is_class_balanced_and_exact_on_two_points():
         fit_ridge(X, np.ones(505, bool))
 
 
+def test_ridge_weights_count_like_repeated_samples():
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(40, 3)).astype(np.float32)
+    y = np.arange(40) < 15
+    plain = fit_ridge(X, y, ridge=0.1)
+    np.testing.assert_allclose(fit_ridge(X, y, 0.1, np.ones(40)), plain, rtol=1e-5, atol=1e-6)
+    # weight 2 on samples 0 and 20 is those samples twice, class balance included
+    twice = fit_ridge(np.concatenate([X, X[[0, 20]]]), np.concatenate([y, y[[0, 20]]]), 0.1)
+    w = np.ones(40)
+    w[[0, 20]] = 2.0
+    np.testing.assert_allclose(fit_ridge(X, y, 0.1, w), twice, rtol=1e-4, atol=1e-5)
+    assert np.abs(fit_ridge(X, y, 0.1, w) - plain).max() > 1e-3
+    with pytest.raises(CameraLabelError, match="weight"):
+        fit_ridge(X, y, 0.1, np.zeros(40))
+
+
+def test_discriminant_memory_learns_from_the_frames_fitted_before():
+    from roadtrace.labeler.camera.discriminant import fit_discriminant, patch_samples
+
+    traj = np.zeros((40, 60), bool)
+    traj[30:, 24:36] = True
+    frames = [_snow_scene(seed=s)[0] for s in (0, 1, 2)]
+    road = _snow_scene()[1]
+    lidar = np.where(np.repeat(np.repeat(road, 2, 0), 2, 1), 1.0, 0.0).astype(np.float32)
+    base = LabelerConfig(min_refrence_feats=40)
+    one = CameraLabeler(backbone=object(), config=base, min_feats_rule="count")
+    mem = CameraLabeler(backbone=object(), config=base.replace(camera_memory=1, camera_memory_weight=0.5),
+                        min_feats_rule="count")
+    samples = []
+    for k, f in enumerate(frames):
+        a = one.label_from_features(f, traj, lidar=lidar)
+        b = mem.label_from_features(f, traj, lidar=lidar)
+        pos, neg = mem._samples(trajectory_patches(traj, f.shape[:2]), f.shape[:2], lidar, f)
+        samples.insert(0, patch_samples(f, pos, neg))
+        if k == 0:  # nothing before: the same model
+            np.testing.assert_array_equal(a.similarity, b.similarity)
+            continue
+        # the frame before, at half weight, and only one frame back (camera_memory 1)
+        X = np.concatenate([samples[0][0], samples[1][0]])
+        y = np.concatenate([samples[0][1], samples[1][1]])
+        w = np.concatenate([np.ones(len(samples[0][1])), np.full(len(samples[1][1]), 0.5)])
+        np.testing.assert_allclose(mem.model, fit_ridge(X, y, base.camera_ridge, w), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(mem.model, fit_discriminant(f, pos, neg, base.camera_ridge, samples[1:2], 0.5),
+                                   rtol=1e-6, atol=1e-7)
+        assert np.abs(mem.model - one.model).max() > 1e-4
+        assert len(mem.earlier) == 1
+    mem.reset()
+    assert len(mem.earlier) == 0 and len(one.earlier) == 0
+    np.testing.assert_array_equal(mem.label_from_features(frames[2], traj, lidar=lidar).similarity,
+                                  one.label_from_features(frames[2], traj, lidar=lidar).similarity)
+    for bad in ({"camera_memory": -1}, {"camera_memory_weight": 0.0}, {"camera_memory_weight": 1.5}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            LabelerConfig(**bad)
+
+
 def test_discriminant_label_is_a_sigmoid_of_four_s():
     np.testing.assert_allclose(discriminant_label(np.array([0.0, 1.0, -1.0])),
                                [0.5, 1 / (1 + np.exp(-4)), 1 / (1 + np.exp(4))], rtol=1e-6)

@@ -59,6 +59,8 @@ model of the last frame that had enough samples (the 200-rule, counted on the po
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import cv2
 import numpy as np
 
@@ -251,12 +253,14 @@ def trajectory_check(label: np.ndarray, trajectory_label: np.ndarray, below: flo
     return np.where(t >= np.float32(below), l, checked).astype(np.float32)
 
 
-def fit_ridge(X: np.ndarray, y: np.ndarray, ridge: float = 1e-2) -> np.ndarray:
+def fit_ridge(X: np.ndarray, y: np.ndarray, ridge: float = 1e-2,
+              weight: np.ndarray | None = None) -> np.ndarray:
     """Class-balanced ridge regression of +1 (y True) / -1 (y False) on X (N, D).
 
     Minimises sum_i a_i (w . x_i + b - t_i)^2 + lam |w|^2 with a_i = 1 / (2 N_class(i)) and
     lam = ``ridge`` x trace(sum_i a_i x_i x_i^T) / D (so the penalty is relative to the
-    features' scale); the bias b is not penalised.  Returns (D + 1,) float32: w then b.
+    features' scale); the bias b is not penalised.  ``weight`` (N,) > 0: a_i = weight_i /
+    (2 x the sum of its class's weights) instead.  Returns (D + 1,) float32: w then b.
     """
     X = np.asarray(X, np.float32)
     y = np.asarray(y, bool)
@@ -267,7 +271,13 @@ def fit_ridge(X: np.ndarray, y: np.ndarray, ridge: float = 1e-2) -> np.ndarray:
         raise CameraLabelError(f"samples: need both classes, got {n_pos} positive and {n_neg} negative")
     if ridge < 0:
         raise CameraLabelError(f"camera_ridge: must be >= 0, got {ridge}")
-    a = np.where(y, 0.5 / n_pos, 0.5 / n_neg).astype(np.float64)
+    if weight is None:
+        a = np.where(y, 0.5 / n_pos, 0.5 / n_neg).astype(np.float64)
+    else:
+        wt = np.asarray(weight, np.float64)
+        if wt.shape != y.shape or not (wt > 0).all():
+            raise CameraLabelError(f"weight: expected {y.shape[0]} positive weights, got shape {wt.shape}")
+        a = np.where(y, 0.5 / wt[y].sum(), 0.5 / wt[~y].sum()) * wt
     Xa = np.concatenate([X, np.ones((len(X), 1), np.float32)], axis=1)
     Xw = Xa * a[:, None].astype(np.float32)
     A = (Xw.T @ Xa).astype(np.float64)
@@ -297,9 +307,9 @@ def discriminant_label(score: np.ndarray, slope: float = SCORE_SLOPE) -> np.ndar
     return (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
 
 
-def fit_discriminant(features: np.ndarray, positive: np.ndarray, negative: np.ndarray,
-                     ridge: float = 1e-2) -> np.ndarray:
-    """The per-frame model from (h, w, D) features and the two (h, w) patch masks."""
+def patch_samples(features: np.ndarray, positive: np.ndarray,
+                  negative: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(X (N, D), y (N,) bool): the features of the positive, then the negative patches."""
     f = np.asarray(features, np.float32)
     pos, neg = np.asarray(positive, bool), np.asarray(negative, bool)
     if f.ndim != 3 or pos.shape != f.shape[:2] or neg.shape != f.shape[:2]:
@@ -308,4 +318,21 @@ def fit_discriminant(features: np.ndarray, positive: np.ndarray, negative: np.nd
         )
     X = np.concatenate([f[pos], f[neg]])
     y = np.concatenate([np.ones(int(pos.sum()), bool), np.zeros(int(neg.sum()), bool)])
-    return fit_ridge(X, y, ridge)
+    return X, y
+
+
+def fit_discriminant(features: np.ndarray, positive: np.ndarray, negative: np.ndarray,
+                     ridge: float = 1e-2, earlier: Sequence[tuple[np.ndarray, np.ndarray]] = (),
+                     decay: float = 1.0) -> np.ndarray:
+    """The model from (h, w, D) features and the two (h, w) patch masks of this frame, and
+    the ``earlier`` frames' samples ((X, y) of :func:`patch_samples`, the latest first), the
+    k-th weighted ``decay ** k`` (``camera_memory``)."""
+    X, y = patch_samples(features, positive, negative)
+    if not earlier:
+        return fit_ridge(X, y, ridge)
+    Xs, ys, ws = [X], [y], [np.ones(len(y))]
+    for k, (Xk, yk) in enumerate(earlier, start=1):
+        Xs.append(Xk)
+        ys.append(yk)
+        ws.append(np.full(len(yk), float(decay) ** k))
+    return fit_ridge(np.concatenate(Xs), np.concatenate(ys), ridge, np.concatenate(ws))

@@ -32,6 +32,7 @@ reference (too few trajectory patches and none before) gets an all-NaN label: un
 """
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import cv2
@@ -48,6 +49,7 @@ from .discriminant import (
     fit_discriminant,
     lidar_negative_filter,
     patch_label as lidar_patch_label,
+    patch_samples,
     ridge_score,
     training_patches,
     trajectory_check,
@@ -217,6 +219,8 @@ class CameraLabeler:
         # camera_trajectory_check: the model taught by the trajectory alone on the frame the
         # main model was fitted on (None: that frame had too few samples for it)
         self.check_model: np.ndarray | None = None
+        # camera_memory: the samples of the frames the model was last fitted on, latest first
+        self.earlier: deque = deque(maxlen=max(int(config.camera_memory), 0))
 
     @property
     def needs_lidar(self) -> bool:
@@ -264,6 +268,7 @@ class CameraLabeler:
         self.model = None
         self.model_n = 0
         self.check_model = None
+        self.earlier.clear()
 
     def _need(self, grid) -> int:
         """The patch count a frame on ``grid`` needs for a fresh reference, given the memory."""
@@ -400,7 +405,10 @@ class CameraLabeler:
         n = int(pos.sum())
         check = lidar is not None and self.config.camera_trajectory_check
         if n >= max(need, 1) and int(neg.sum()) >= max(need, 1):
-            self.model = fit_discriminant(f, pos, neg, self.config.camera_ridge)
+            self.model = fit_discriminant(f, pos, neg, self.config.camera_ridge, tuple(self.earlier),
+                                          self.config.camera_memory_weight)
+            if self.earlier.maxlen:
+                self.earlier.appendleft(patch_samples(f, pos, neg))
             self.model_n = n
             self.check_model = self._fit_trajectory_alone(f, traj, hidden) if check else None
             source = "current"
