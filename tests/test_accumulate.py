@@ -263,7 +263,7 @@ class _SpyCamera:
     def __init__(self):
         self.taught = []
 
-    def label_from_features(self, feats, traj_mask, shape, lidar=None, height=None):
+    def label_from_features(self, feats, traj_mask, shape, lidar=None, height=None, hidden=None):
         from types import SimpleNamespace
 
         self.taught.append(None if lidar is None else lidar.copy())

@@ -275,7 +275,13 @@ def test_the_camera_does_not_learn_a_hidden_trajectory_as_road():
     pos_h, neg_h = c2._samples(tp, grid, None, hidden=hid)
     pos, neg = c2._samples(tp, grid, None)
     assert np.array_equal(pos_h, pos & ~hid) and np.array_equal(neg_h & ~hid, neg & ~hid)
-    assert not (neg_h & hid).any()  # hidden is neither: not learnt at all
+    assert not (neg_h & hid).any()  # no lidar label calls them background: not learnt at all
     assert not neg_h[8:12, 9:21].any()  # 0.5 widths of six patches beside it: no negative there
+    # where the lidar calls the hidden patches background (the car's face with the lidar half),
+    # they are negatives like any other patch: the camera learns the car as not road
+    lid0 = lidar.copy()
+    lid0[16:24, 24:36] = 0.0
+    pos0, neg0 = cam._samples(tp, grid, lid0, hidden=cam._hidden(hidden, grid, (40, 60)))
+    assert neg0[car].all() and not pos0[car].any()
     with pytest.raises(Exception, match="hidden"):
         cam.label_from_features(f, traj, lidar=lidar, hidden=np.zeros((4, 4), bool))
