@@ -402,6 +402,18 @@ def road_height(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return np.interp(np.hypot(pts[:, 0], pts[:, 1]), cr[order], c[order, 2])
 
 
+def road_feet(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """``points`` (n, 3) dropped onto the road: the same x, y at :func:`road_height`."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    return np.column_stack([pts[:, :2], road_height(pts, centre)])
+
+
+def _longest_edges(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Each triangle's longest edge in 3-D: (T,) for ``triangles`` (T, 3) into ``points``."""
+    p = points[triangles]
+    return np.linalg.norm(p - p[:, [1, 2, 0]], axis=2).max(axis=1)
+
+
 def obstacle_points(points: np.ndarray, centre: np.ndarray, height: float) -> np.ndarray:
     """Which ``points`` (n, 3) stand more than ``height`` m above the road
     (:func:`road_height` of the kept rings' centres ``centre``).  Returns (n,) bool; all
@@ -421,9 +433,7 @@ def upright_points(points: np.ndarray, uv: np.ndarray, ring: np.ndarray, max_edg
     out = np.zeros(len(pts), dtype=bool)
     tri = ring_ladder_triangles(np.asarray(uv, dtype=np.float64).reshape(-1, 2), np.asarray(ring))
     if len(tri):
-        p = pts[tri]
-        edge = np.linalg.norm(p - p[:, [1, 2, 0]], axis=2).max(axis=1)
-        out[tri[edge <= max_edge].ravel()] = True
+        out[tri[_longest_edges(pts, tri) <= max_edge].ravel()] = True
     return out
 
 
@@ -445,14 +455,12 @@ def obstacle_face(points: np.ndarray, ring: np.ndarray, centre: np.ndarray, max_
     if len(pts) < 3 or len(centre) == 0:
         return np.zeros((H, W), dtype=bool)
     r = np.asarray(ring, dtype=np.int64).reshape(-1)
-    feet = np.column_stack([pts[:, :2], road_height(pts, centre)])
-    p = np.concatenate([pts, feet])
+    p = np.concatenate([pts, road_feet(pts, centre)])
     q, _ = project_points(p, K, extrinsics)
     tri = ring_ladder_triangles(q, np.concatenate([r, np.full(len(r), r.min() - 1)]))
     if len(tri) == 0:
         return np.zeros((H, W), dtype=bool)
-    edge = np.linalg.norm(p[tri] - p[tri][:, [1, 2, 0]], axis=2).max(axis=1)
-    face = rasterize_triangles(q, np.ones(len(q)), tri[edge <= max_edge], (H, W))
+    face = rasterize_triangles(q, np.ones(len(q)), tri[_longest_edges(p, tri) <= max_edge], (H, W))
     return np.isfinite(face)
 
 
@@ -661,8 +669,7 @@ def occluded_trajectory(frame: Frame, traj: Trajectory, cfg: LabelerConfig, marg
     idx, pts = idx[up], pts[up]
     if len(idx) < 3:
         return none
-    feet = np.column_stack([pts[:, :2], road_height(pts, traj.center)])
-    fuv, _ = project_points(feet, frame.calib.K, frame.calib.extrinsics)
+    fuv, _ = project_points(road_feet(pts, traj.center), frame.calib.K, frame.calib.extrinsics)
     k = np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)
     near = cv2.dilate(traj.mask.astype(np.uint8), k).astype(bool)
     col, row = np.rint(np.nan_to_num(fuv[:, 0], nan=-1)), np.rint(np.nan_to_num(fuv[:, 1], nan=-1))

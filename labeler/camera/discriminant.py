@@ -325,9 +325,16 @@ def fit_discriminant(features: np.ndarray, positive: np.ndarray, negative: np.nd
                      ridge: float = 1e-2, earlier: Sequence[tuple[np.ndarray, np.ndarray]] = (),
                      decay: float = 1.0) -> np.ndarray:
     """The model from (h, w, D) features and the two (h, w) patch masks of this frame, and
-    the ``earlier`` frames' samples ((X, y) of :func:`patch_samples`, the latest first), the
-    k-th weighted ``decay ** k`` (``camera_memory``)."""
-    X, y = patch_samples(features, positive, negative)
+    the ``earlier`` frames' samples (see :func:`fit_samples`)."""
+    return fit_samples(patch_samples(features, positive, negative), ridge, earlier, decay)
+
+
+def fit_samples(samples: tuple[np.ndarray, np.ndarray], ridge: float = 1e-2,
+                earlier: Sequence[tuple[np.ndarray, np.ndarray]] = (), decay: float = 1.0) -> np.ndarray:
+    """The model from this frame's ``samples`` and the ``earlier`` frames' ((X, y) of
+    :func:`patch_samples`, the latest first), the k-th weighted ``decay ** k``
+    (``camera_memory``)."""
+    X, y = samples
     if not earlier:
         return fit_ridge(X, y, ridge)
     Xs, ys, ws = [X], [y], [np.ones(len(y))]

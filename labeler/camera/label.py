@@ -49,6 +49,7 @@ from .discriminant import (
     fit_discriminant,
     lidar_negative_filter,
     patch_label as lidar_patch_label,
+    fit_samples,
     patch_samples,
     ridge_score,
     training_patches,
@@ -405,10 +406,11 @@ class CameraLabeler:
         n = int(pos.sum())
         check = lidar is not None and self.config.camera_trajectory_check
         if n >= max(need, 1) and int(neg.sum()) >= max(need, 1):
-            self.model = fit_discriminant(f, pos, neg, self.config.camera_ridge, tuple(self.earlier),
-                                          self.config.camera_memory_weight)
+            now = patch_samples(f, pos, neg)
+            self.model = fit_samples(now, self.config.camera_ridge, tuple(self.earlier),
+                                     self.config.camera_memory_weight)
             if self.earlier.maxlen:
-                self.earlier.appendleft(patch_samples(f, pos, neg))
+                self.earlier.appendleft(now)
             self.model_n = n
             self.check_model = self._fit_trajectory_alone(f, traj, hidden) if check else None
             source = "current"
