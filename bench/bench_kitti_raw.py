@@ -173,6 +173,9 @@ def main(argv=None) -> int:
     hist_ms, hist_stage = whole_label(cfg.replace(width_continuity=True, width_history=65.0))
     # the camera's memory (off by default): three frames' samples more in the ridge fit
     memory_ms, memory_stage = whole_label(cfg.replace(camera_memory=3, camera_memory_weight=0.5))
+    # and its gate: the earlier positives this frame's own model calls road (one fit more)
+    gate_ms, gate_stage = whole_label(cfg.replace(camera_memory=3, camera_memory_weight=0.5,
+                                                  camera_memory_gate=0.0))
     rule_ms = width_rule_cost(frames, cfg, max(5, args.repeat))
     obstacle_ms = obstacle_cost(frames, cfg, max(5, args.repeat))
 
@@ -209,6 +212,8 @@ def main(argv=None) -> int:
         "width_whole_label_without_backbone_ms": without_backbone(width_ms, width_stage),
         "memory_label_stages_ms": {k: med(v) for k, v in memory_stage.items()},
         "memory_whole_label_without_backbone_ms": without_backbone(memory_ms, memory_stage),
+        "memory_gate_label_stages_ms": {k: med(v) for k, v in gate_stage.items()},
+        "memory_gate_whole_label_without_backbone_ms": without_backbone(gate_ms, gate_stage),
     }
     print(f"KITTI raw {args.drive}: {len(frames)} frames from {src}, one thread, medians per frame")
     print(f"  scan {res['points_per_scan']:.0f} points, image {res['image'][1]}x{res['image'][0]}")
@@ -249,6 +254,11 @@ def main(argv=None) -> int:
           f"({m['camera'] / ls['camera']:.2f} x), whole label without the backbone "
           f"{res['memory_whole_label_without_backbone_ms']:.1f} ms against {res['whole_label_without_backbone_ms']:.1f} ms "
           f"({res['memory_whole_label_without_backbone_ms'] / res['whole_label_without_backbone_ms']:.2f} x)")
+    g = res["memory_gate_label_stages_ms"]
+    print(f"  with camera_memory_gate 0 as well (same process): camera stage {g['camera']:.1f} ms "
+          f"({g['camera'] / m['camera']:.2f} x the memory's, {g['camera'] / ls['camera']:.2f} x without memory), "
+          f"whole label without the backbone {res['memory_gate_whole_label_without_backbone_ms']:.1f} ms "
+          f"({res['memory_gate_whole_label_without_backbone_ms'] / res['whole_label_without_backbone_ms']:.2f} x)")
     o = obstacle_ms
     print(f"  lidar_obstacle_height 0.3 on steps 7-10 alone (same process, interleaved): {o['without']:.1f} ms "
           f"without, {o['with']:.1f} ms with it ({o['with'] / o['without']:.2f} x); it changed the pixel label "

@@ -654,6 +654,61 @@ def test_discriminant_memory_learns_from_the_frames_fitted_before():
             LabelerConfig(**bad)
 
 
+def test_memory_gate_forgets_the_earlier_road_this_frame_calls_background():
+    from roadtrace.labeler.camera.discriminant import agreeing_samples, fit_samples
+
+    rng = np.random.default_rng(5)
+
+    def blob(centre, n):
+        return (np.asarray(centre, np.float32) + 0.1 * rng.normal(size=(n, 2))).astype(np.float32)
+
+    # this frame: road at (1, 0) against snow at (-1, 0) and a shoulder at (0, 1) it calls background
+    now = (np.concatenate([blob((1, 0), 60), blob((-1, 0), 60), blob((0, 1), 30)]),
+           np.arange(150) < 60)
+    # the frame before: its lidar called the shoulder road, and the oncoming lane (1, -0.5) too
+    before = (np.concatenate([blob((1, 0), 40), blob((0, 1), 30), blob((1, -0.5), 20), blob((-1, 0), 60)]),
+              np.arange(150) < 90)
+    shoulder, lane = np.array([[0.0, 1.0]]), np.array([[1.0, -0.5]])
+    own = fit_samples(now)
+    kept = agreeing_samples(before, own, 0.0)
+    # the shoulder's 30 positives go, the lane and the road stay, every negative stays
+    assert int(kept[1].sum()) == 60 and int((~kept[1]).sum()) == 60
+    assert (ridge_score(kept[0][kept[1]], own) > 0).all()
+    ungated = fit_samples(now, earlier=[before], decay=0.5)
+    gated = fit_samples(now, earlier=[before], decay=0.5, gate=0.0)
+    np.testing.assert_allclose(gated, fit_samples(now, earlier=[kept], decay=0.5), rtol=1e-6, atol=1e-7)
+    assert ridge_score(shoulder, ungated)[0] > ridge_score(shoulder, gated)[0] + 0.2
+    assert ridge_score(shoulder, gated)[0] < 0 < ridge_score(lane, gated)[0]
+    # a gate below every score keeps all: the plain memory
+    np.testing.assert_allclose(fit_samples(now, earlier=[before], decay=0.5, gate=-1e9), ungated, rtol=1e-6)
+    # through the labeler: the config reaches the fit (this frame's and the gated frame before's
+    # samples), and is refused out of range by name
+    from roadtrace.labeler.camera.discriminant import patch_samples
+
+    traj = np.zeros((40, 60), bool)
+    traj[30:, 24:36] = True
+    road = _snow_scene()[1]
+    lidar = np.where(np.repeat(np.repeat(road, 2, 0), 2, 1), 1.0, 0.0).astype(np.float32)
+    cfg = LabelerConfig(min_refrence_feats=40, camera_memory=1, camera_memory_weight=0.5)
+    cams = [CameraLabeler(backbone=object(), config=cfg.replace(camera_memory_gate=g), min_feats_rule="count")
+            for g in (None, 0.9)]
+    got = []
+    for f in (_snow_scene(seed=0)[0], _snow_scene(seed=1)[0]):
+        pos, neg = cams[0]._samples(trajectory_patches(traj, f.shape[:2]), f.shape[:2], lidar, f)
+        got.insert(0, patch_samples(f, pos, neg))
+        for cam in cams:
+            cam.label_from_features(f, traj, lidar=lidar)
+    np.testing.assert_allclose(cams[1].model, fit_samples(got[0], cfg.camera_ridge, got[1:], 0.5, 0.9),
+                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(cams[0].model, fit_samples(got[0], cfg.camera_ridge, got[1:], 0.5),
+                               rtol=1e-5, atol=1e-6)
+    dropped = len(got[1][1]) - len(agreeing_samples(got[1], fit_samples(got[0], cfg.camera_ridge), 0.9)[1])
+    assert dropped > 0 and np.abs(cams[1].model - cams[0].model).max() > 1e-4
+    for bad in (1.5, -2.0):
+        with pytest.raises(ConfigError, match="camera_memory_gate"):
+            LabelerConfig(camera_memory=1, camera_memory_gate=bad)
+
+
 def test_discriminant_label_is_a_sigmoid_of_four_s():
     np.testing.assert_allclose(discriminant_label(np.array([0.0, 1.0, -1.0])),
                                [0.5, 1 / (1 + np.exp(-4)), 1 / (1 + np.exp(4))], rtol=1e-6)

@@ -93,9 +93,11 @@ def test_frame_without_trajectory_uses_the_remembered_prototype(seq):
     assert fresh.prototype_source == "none" and not fresh.mask.any()
 
 
-@pytest.mark.parametrize("check,memory", [(False, 0), (True, 0), (False, 2)])
-def test_warm_up_reproduces_a_sequential_run(seq, check, memory):
-    lab = Autolabeler(seq.config.replace(camera_trajectory_check=check, camera_memory=memory))
+@pytest.mark.parametrize("check,memory,gate", [(False, 0, None), (True, 0, None), (False, 2, None),
+                                              (False, 2, 0.0)])
+def test_warm_up_reproduces_a_sequential_run(seq, check, memory, gate):
+    lab = Autolabeler(seq.config.replace(camera_trajectory_check=check, camera_memory=memory,
+                                         camera_memory_gate=gate))
     sequential = [lab.label(f) for f in seq]
     lab.reset()
     assert lab.warm_up(seq, 3)
@@ -104,7 +106,7 @@ def test_warm_up_reproduces_a_sequential_run(seq, check, memory):
     np.testing.assert_array_equal(resumed.mask, sequential[3].mask)
     if memory:  # the frames the memory holds are part of it too: two, fitted before frame 3
         assert len(lab.camera.earlier) == memory
-        once = Autolabeler(seq.config.replace(camera_memory=memory))
+        once = Autolabeler(seq.config.replace(camera_memory=memory, camera_memory_gate=gate))
         for f in (seq[2], seq[3]):  # a warm-up from frame 2 alone holds one frame less
             out = once.label(f)
         assert np.abs(out.soft - resumed.soft).max() > 0

@@ -329,14 +329,30 @@ def fit_discriminant(features: np.ndarray, positive: np.ndarray, negative: np.nd
     return fit_samples(patch_samples(features, positive, negative), ridge, earlier, decay)
 
 
+def agreeing_samples(samples: tuple[np.ndarray, np.ndarray], model: np.ndarray,
+                     margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """(X, y) of :func:`patch_samples` without the positives that ``model`` scores at or
+    below ``margin`` (``camera_memory_gate``: an earlier frame's road that this frame's own
+    model does not call road); the negatives all kept."""
+    X, y = samples
+    y = np.asarray(y, bool)
+    keep = ~y | (ridge_score(X, model) > margin)
+    return X[keep], y[keep]
+
+
 def fit_samples(samples: tuple[np.ndarray, np.ndarray], ridge: float = 1e-2,
-                earlier: Sequence[tuple[np.ndarray, np.ndarray]] = (), decay: float = 1.0) -> np.ndarray:
+                earlier: Sequence[tuple[np.ndarray, np.ndarray]] = (), decay: float = 1.0,
+                gate: float | None = None) -> np.ndarray:
     """The model from this frame's ``samples`` and the ``earlier`` frames' ((X, y) of
     :func:`patch_samples`, the latest first), the k-th weighted ``decay ** k``
-    (``camera_memory``)."""
+    (``camera_memory``).  ``gate``: the earlier frames' positives only where the model of
+    this frame's samples alone scores them above it (:func:`agreeing_samples`)."""
     X, y = samples
     if not earlier:
         return fit_ridge(X, y, ridge)
+    if gate is not None:
+        own = fit_ridge(X, y, ridge)
+        earlier = [agreeing_samples(s, own, gate) for s in earlier]
     Xs, ys, ws = [X], [y], [np.ones(len(y))]
     for k, (Xk, yk) in enumerate(earlier, start=1):
         Xs.append(Xk)

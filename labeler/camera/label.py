@@ -408,7 +408,7 @@ class CameraLabeler:
         if n >= max(need, 1) and int(neg.sum()) >= max(need, 1):
             now = patch_samples(f, pos, neg)
             self.model = fit_samples(now, self.config.camera_ridge, tuple(self.earlier),
-                                     self.config.camera_memory_weight)
+                                     self.config.camera_memory_weight, self.config.camera_memory_gate)
             if self.earlier.maxlen:
                 self.earlier.appendleft(now)
             self.model_n = n
