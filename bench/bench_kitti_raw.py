@@ -173,9 +173,9 @@ def main(argv=None) -> int:
     hist_ms, hist_stage = whole_label(cfg.replace(width_continuity=True, width_history=65.0))
     # the camera's memory (off by default): three frames' samples more in the ridge fit
     memory_ms, memory_stage = whole_label(cfg.replace(camera_memory=3, camera_memory_weight=0.5))
-    # and its gate: the earlier positives this frame's own model calls road (one fit more)
+    # and its gate: the earlier positives most of whose 5 nearest samples of this frame are road
     gate_ms, gate_stage = whole_label(cfg.replace(camera_memory=3, camera_memory_weight=0.5,
-                                                  camera_memory_gate=0.0))
+                                                  camera_memory_gate=5))
     rule_ms = width_rule_cost(frames, cfg, max(5, args.repeat))
     obstacle_ms = obstacle_cost(frames, cfg, max(5, args.repeat))
 
@@ -255,7 +255,7 @@ def main(argv=None) -> int:
           f"{res['memory_whole_label_without_backbone_ms']:.1f} ms against {res['whole_label_without_backbone_ms']:.1f} ms "
           f"({res['memory_whole_label_without_backbone_ms'] / res['whole_label_without_backbone_ms']:.2f} x)")
     g = res["memory_gate_label_stages_ms"]
-    print(f"  with camera_memory_gate 0 as well (same process): camera stage {g['camera']:.1f} ms "
+    print(f"  with camera_memory_gate 5 as well (same process): camera stage {g['camera']:.1f} ms "
           f"({g['camera'] / m['camera']:.2f} x the memory's, {g['camera'] / ls['camera']:.2f} x without memory), "
           f"whole label without the backbone {res['memory_gate_whole_label_without_backbone_ms']:.1f} ms "
           f"({res['memory_gate_whole_label_without_backbone_ms'] / res['whole_label_without_backbone_ms']:.2f} x)")

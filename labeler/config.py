@@ -226,11 +226,11 @@ class LabelerConfig:
     # samples (a car in the trajectory, a lidar positive that is shoulder) weigh less.
     camera_memory: int = 0
     camera_memory_weight: float = 1.0
-    # With the memory: the earlier frames' positives only where this frame's own model (its
-    # samples alone) scores them above this (about +1 on its road, -1 on its negatives; null =
-    # all kept).  An earlier frame's lidar road that this frame does not see as road (a level
-    # shoulder the lidar called road there) is not learnt again.
-    camera_memory_gate: float | None = None
+    # With the memory: the earlier frames' positives only where most of their
+    # camera_memory_gate (k) nearest samples of this frame (in feature space) are road; null =
+    # all kept.  An earlier frame's lidar road that looks like what this frame calls background
+    # (a level shoulder the lidar called road there) is not learnt again.
+    camera_memory_gate: int | None = None
     # --- 12. fusion --------------------------------------------------------------------------
     # "mean" (paper) | "confidence" (the lidar weighs |2 l - 1| against the camera's 0.5) |
     # "camera-confidence" (the camera weighs 2 |2 l_cam - 1| + 0.1 against the lidar's
@@ -366,9 +366,9 @@ def _validate(cfg: LabelerConfig) -> None:
         raise ConfigError(f"width_recover: must be in (0.5, 1] (above the road's 0.5) or null, got {cfg.width_recover}")
     if cfg.camera_memory_weight > 1:
         raise ConfigError(f"camera_memory_weight: must be in (0, 1] (a frame fitted before weighs no more than this one), got {cfg.camera_memory_weight}")
-    if cfg.camera_memory_gate is not None and not -1 <= cfg.camera_memory_gate <= 1:
-        raise ConfigError("camera_memory_gate: must be in [-1, 1] (this frame's model scores about +1 on "
-                          f"its road, -1 on its negatives) or null, got {cfg.camera_memory_gate}")
+    if cfg.camera_memory_gate is not None and not cfg.camera_memory_gate >= 1:
+        raise ConfigError("camera_memory_gate: must be >= 1 (the nearest samples that vote) or null, "
+                          f"got {cfg.camera_memory_gate}")
     if cfg.lidar_obstacle_height is not None and not cfg.lidar_obstacle_height > 0:
         raise ConfigError(f"lidar_obstacle_height: must be > 0 (m above the road) or null, got {cfg.lidar_obstacle_height}")
     below = cfg.camera_side_negatives_lidar_below

@@ -654,8 +654,25 @@ def test_discriminant_memory_learns_from_the_frames_fitted_before():
             LabelerConfig(**bad)
 
 
+def test_neighbour_vote_counts_the_road_among_the_nearest_samples():
+    from roadtrace.labeler.camera.discriminant import neighbour_vote
+
+    Xs = np.array([[0.0, 0], [0.1, 0], [0.2, 0], [5, 0], [5.1, 0]], np.float32)
+    ys = np.array([True, True, False, False, False])
+    X = np.array([[0.05, 0], [5.05, 0], [2.4, 0]], np.float32)
+    np.testing.assert_allclose(neighbour_vote(X, (Xs, ys), 1), [1, 0, 0])
+    np.testing.assert_allclose(neighbour_vote(X, (Xs, ys), 3), [2 / 3, 0, 2 / 3], rtol=1e-6)
+    # chunks give the same votes; more neighbours than samples: all of them vote
+    np.testing.assert_allclose(neighbour_vote(X, (Xs, ys), 3, chunk=1), neighbour_vote(X, (Xs, ys), 3))
+    np.testing.assert_allclose(neighbour_vote(X, (Xs, ys), 9), [0.4, 0.4, 0.4], rtol=1e-6)
+    with pytest.raises(CameraLabelError, match="camera_memory_gate"):
+        neighbour_vote(X, (Xs, ys), 0)
+    with pytest.raises(CameraLabelError, match="features"):
+        neighbour_vote(X[:, :1], (Xs, ys), 1)
+
+
 def test_memory_gate_forgets_the_earlier_road_this_frame_calls_background():
-    from roadtrace.labeler.camera.discriminant import agreeing_samples, fit_samples
+    from roadtrace.labeler.camera.discriminant import agreeing_samples, fit_samples, patch_samples
 
     rng = np.random.default_rng(5)
 
@@ -665,46 +682,48 @@ def test_memory_gate_forgets_the_earlier_road_this_frame_calls_background():
     # this frame: road at (1, 0) against snow at (-1, 0) and a shoulder at (0, 1) it calls background
     now = (np.concatenate([blob((1, 0), 60), blob((-1, 0), 60), blob((0, 1), 30)]),
            np.arange(150) < 60)
-    # the frame before: its lidar called the shoulder road, and the oncoming lane (1, -0.5) too
-    before = (np.concatenate([blob((1, 0), 40), blob((0, 1), 30), blob((1, -0.5), 20), blob((-1, 0), 60)]),
+    # the frame before: its lidar called the shoulder road, and the oncoming lane (0.8, -0.6) too
+    before = (np.concatenate([blob((1, 0), 40), blob((0, 1), 30), blob((0.8, -0.6), 20), blob((-1, 0), 60)]),
               np.arange(150) < 90)
-    shoulder, lane = np.array([[0.0, 1.0]]), np.array([[1.0, -0.5]])
-    own = fit_samples(now)
-    kept = agreeing_samples(before, own, 0.0)
-    # the shoulder's 30 positives go, the lane and the road stay, every negative stays
-    assert int(kept[1].sum()) == 60 and int((~kept[1]).sum()) == 60
-    assert (ridge_score(kept[0][kept[1]], own) > 0).all()
+    shoulder = np.array([[0.0, 1.0]])
+    kept = agreeing_samples(before, now, 5)
+    # the shoulder's 30 positives go, the road and the lane (nearest this frame's road) stay,
+    # every negative stays
+    np.testing.assert_array_equal(kept[1], np.arange(120) < 60)
+    np.testing.assert_array_equal(kept[0][:40], before[0][:40])
+    np.testing.assert_array_equal(kept[0][40:60], before[0][70:90])
     ungated = fit_samples(now, earlier=[before], decay=0.5)
-    gated = fit_samples(now, earlier=[before], decay=0.5, gate=0.0)
+    gated = fit_samples(now, earlier=[before], decay=0.5, gate=5)
     np.testing.assert_allclose(gated, fit_samples(now, earlier=[kept], decay=0.5), rtol=1e-6, atol=1e-7)
     assert ridge_score(shoulder, ungated)[0] > ridge_score(shoulder, gated)[0] + 0.2
-    assert ridge_score(shoulder, gated)[0] < 0 < ridge_score(lane, gated)[0]
-    # a gate below every score keeps all: the plain memory
-    np.testing.assert_allclose(fit_samples(now, earlier=[before], decay=0.5, gate=-1e9), ungated, rtol=1e-6)
+    assert ridge_score(shoulder, gated)[0] < 0
+    # a frame before that agrees with this one keeps all its samples: the plain memory
+    same = agreeing_samples(now, now, 5)
+    np.testing.assert_array_equal(same[1], now[1])
     # through the labeler: the config reaches the fit (this frame's and the gated frame before's
     # samples), and is refused out of range by name
-    from roadtrace.labeler.camera.discriminant import patch_samples
-
     traj = np.zeros((40, 60), bool)
     traj[30:, 24:36] = True
     road = _snow_scene()[1]
     lidar = np.where(np.repeat(np.repeat(road, 2, 0), 2, 1), 1.0, 0.0).astype(np.float32)
+    lidar[:, :30] = 1.0  # frame 0's lidar calls the snow left of the road road too
     cfg = LabelerConfig(min_refrence_feats=40, camera_memory=1, camera_memory_weight=0.5)
     cams = [CameraLabeler(backbone=object(), config=cfg.replace(camera_memory_gate=g), min_feats_rule="count")
-            for g in (None, 0.9)]
+            for g in (None, 5)]
     got = []
-    for f in (_snow_scene(seed=0)[0], _snow_scene(seed=1)[0]):
-        pos, neg = cams[0]._samples(trajectory_patches(traj, f.shape[:2]), f.shape[:2], lidar, f)
+    for k, f in enumerate((_snow_scene(seed=0)[0], _snow_scene(seed=1)[0])):
+        lid = lidar if k == 0 else np.where(np.repeat(np.repeat(road, 2, 0), 2, 1), 1.0, 0.0).astype(np.float32)
+        pos, neg = cams[0]._samples(trajectory_patches(traj, f.shape[:2]), f.shape[:2], lid, f)
         got.insert(0, patch_samples(f, pos, neg))
         for cam in cams:
-            cam.label_from_features(f, traj, lidar=lidar)
-    np.testing.assert_allclose(cams[1].model, fit_samples(got[0], cfg.camera_ridge, got[1:], 0.5, 0.9),
+            cam.label_from_features(f, traj, lidar=lid)
+    np.testing.assert_allclose(cams[1].model, fit_samples(got[0], cfg.camera_ridge, got[1:], 0.5, 5),
                                rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(cams[0].model, fit_samples(got[0], cfg.camera_ridge, got[1:], 0.5),
                                rtol=1e-5, atol=1e-6)
-    dropped = len(got[1][1]) - len(agreeing_samples(got[1], fit_samples(got[0], cfg.camera_ridge), 0.9)[1])
+    dropped = len(got[1][1]) - len(agreeing_samples(got[1], got[0], 5)[1])
     assert dropped > 0 and np.abs(cams[1].model - cams[0].model).max() > 1e-4
-    for bad in (1.5, -2.0):
+    for bad in (0, -1, 2.5):
         with pytest.raises(ConfigError, match="camera_memory_gate"):
             LabelerConfig(camera_memory=1, camera_memory_gate=bad)
 

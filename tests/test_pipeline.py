@@ -94,7 +94,7 @@ def test_frame_without_trajectory_uses_the_remembered_prototype(seq):
 
 
 @pytest.mark.parametrize("check,memory,gate", [(False, 0, None), (True, 0, None), (False, 2, None),
-                                              (False, 2, 0.0)])
+                                              (False, 2, 5)])
 def test_warm_up_reproduces_a_sequential_run(seq, check, memory, gate):
     lab = Autolabeler(seq.config.replace(camera_trajectory_check=check, camera_memory=memory,
                                          camera_memory_gate=gate))

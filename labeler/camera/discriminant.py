@@ -329,30 +329,60 @@ def fit_discriminant(features: np.ndarray, positive: np.ndarray, negative: np.nd
     return fit_samples(patch_samples(features, positive, negative), ridge, earlier, decay)
 
 
-def agreeing_samples(samples: tuple[np.ndarray, np.ndarray], model: np.ndarray,
-                     margin: float) -> tuple[np.ndarray, np.ndarray]:
-    """(X, y) of :func:`patch_samples` without the positives that ``model`` scores at or
-    below ``margin`` (``camera_memory_gate``: an earlier frame's road that this frame's own
-    model does not call road); the negatives all kept."""
-    X, y = samples
+def neighbour_vote(X: np.ndarray, samples: tuple[np.ndarray, np.ndarray], k: int = 5,
+                   chunk: int = 2048) -> np.ndarray:
+    """(N,) float32: the fraction of road among the ``k`` samples ((X, y) of
+    :func:`patch_samples`) nearest to each row of ``X`` (N, D), by Euclidean distance."""
+    Xs, ys = samples
+    Xs = np.asarray(Xs, np.float32)
+    ys = np.asarray(ys, bool)
+    X = np.asarray(X, np.float32)
+    if X.ndim != 2 or Xs.ndim != 2 or X.shape[1] != Xs.shape[1]:
+        raise CameraLabelError(f"features: expected (N, D) and (M, D), got {X.shape} and {Xs.shape}")
+    if int(k) < 1 or not len(ys):
+        raise CameraLabelError(f"camera_memory_gate: {k} neighbours of {len(ys)} samples")
+    k = min(int(k), len(ys))  # a frame with fewer samples: all of them vote
+    sq = (Xs * Xs).sum(axis=1)
+    vote = np.empty(len(X), np.float32)
+    for i in range(0, len(X), chunk):
+        d = X[i:i + chunk] @ Xs.T
+        d *= -2.0
+        d += sq[None, :]  # |x - s|^2 less |x|^2: the same order along each row
+        rows = np.arange(len(d))
+        road = np.zeros(len(d), np.float32)
+        for _ in range(k):  # k passes of argmin: a few times faster than argpartition for small k
+            near = d.argmin(axis=1)
+            road += ys[near]
+            d[rows, near] = np.inf
+        vote[i:i + chunk] = road / k
+    return vote
+
+
+def agreeing_samples(earlier: tuple[np.ndarray, np.ndarray], samples: tuple[np.ndarray, np.ndarray],
+                     k: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """``earlier`` ((X, y) of :func:`patch_samples`) without the positives most of whose ``k``
+    nearest ``samples`` (this frame's) are negatives (``camera_memory_gate``: an earlier
+    frame's road that looks like what this frame calls background); the negatives all kept."""
+    X, y = earlier
     y = np.asarray(y, bool)
-    keep = ~y | (ridge_score(X, model) > margin)
+    keep = ~y
+    if y.any():
+        keep[y] = neighbour_vote(X[y], samples, k) >= 0.5
     return X[keep], y[keep]
 
 
 def fit_samples(samples: tuple[np.ndarray, np.ndarray], ridge: float = 1e-2,
                 earlier: Sequence[tuple[np.ndarray, np.ndarray]] = (), decay: float = 1.0,
-                gate: float | None = None) -> np.ndarray:
+                gate: int | None = None) -> np.ndarray:
     """The model from this frame's ``samples`` and the ``earlier`` frames' ((X, y) of
     :func:`patch_samples`, the latest first), the k-th weighted ``decay ** k``
-    (``camera_memory``).  ``gate``: the earlier frames' positives only where the model of
-    this frame's samples alone scores them above it (:func:`agreeing_samples`)."""
+    (``camera_memory``).  ``gate`` (k): the earlier frames' positives only where most of
+    their k nearest samples of this frame are road (:func:`agreeing_samples`)."""
     X, y = samples
     if not earlier:
         return fit_ridge(X, y, ridge)
     if gate is not None:
-        own = fit_ridge(X, y, ridge)
-        earlier = [agreeing_samples(s, own, gate) for s in earlier]
+        earlier = [agreeing_samples(s, samples, gate) for s in earlier]
     Xs, ys, ws = [X], [y], [np.ones(len(y))]
     for k, (Xk, yk) in enumerate(earlier, start=1):
         Xs.append(Xk)
