@@ -616,7 +616,7 @@ def test_ridge_weights_count_like_repeated_samples():
 
 
 def test_discriminant_memory_learns_from_the_frames_fitted_before():
-    from roadtrace.labeler.camera.discriminant import fit_discriminant, patch_samples
+    from roadtrace.labeler.camera.discriminant import fit_samples, patch_samples
 
     traj = np.zeros((40, 60), bool)
     traj[30:, 24:36] = True
@@ -641,7 +641,7 @@ def test_discriminant_memory_learns_from_the_frames_fitted_before():
         y = np.concatenate([samples[0][1], samples[1][1]])
         w = np.concatenate([np.ones(len(samples[0][1])), np.full(len(samples[1][1]), 0.5)])
         np.testing.assert_allclose(mem.model, fit_ridge(X, y, base.camera_ridge, w), rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(mem.model, fit_discriminant(f, pos, neg, base.camera_ridge, samples[1:2], 0.5),
+        np.testing.assert_allclose(mem.model, fit_samples(patch_samples(f, pos, neg), base.camera_ridge, samples[1:2], 0.5),
                                    rtol=1e-6, atol=1e-7)
         assert np.abs(mem.model - one.model).max() > 1e-4
         assert len(mem.earlier) == 1

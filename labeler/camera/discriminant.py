@@ -322,11 +322,10 @@ def patch_samples(features: np.ndarray, positive: np.ndarray,
 
 
 def fit_discriminant(features: np.ndarray, positive: np.ndarray, negative: np.ndarray,
-                     ridge: float = 1e-2, earlier: Sequence[tuple[np.ndarray, np.ndarray]] = (),
-                     decay: float = 1.0) -> np.ndarray:
-    """The model from (h, w, D) features and the two (h, w) patch masks of this frame, and
-    the ``earlier`` frames' samples (see :func:`fit_samples`)."""
-    return fit_samples(patch_samples(features, positive, negative), ridge, earlier, decay)
+                     ridge: float = 1e-2) -> np.ndarray:
+    """The per-frame model from (h, w, D) features and the two (h, w) patch masks (the
+    memory's fit, with earlier frames' samples: :func:`fit_samples`)."""
+    return fit_ridge(*patch_samples(features, positive, negative), ridge)
 
 
 def neighbour_vote(X: np.ndarray, samples: tuple[np.ndarray, np.ndarray], k: int = 5,
