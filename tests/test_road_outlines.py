@@ -180,6 +180,9 @@ def test_ablation_on_the_real_drive_against_its_outlines(drive_table, tmp_path, 
     iou = {k: v["iou"] for k, v in rows.items()}
     assert iou["gradient"] > 0.9 and iou["height+gradient+crf"] > 0.9
     assert iou["camera+height+gradient+crf"] > 0.83
+    # the camera alone takes its side negatives beyond the street (the KITTI params'
+    # camera_side_negatives_alone 8): 3 widths lay on its far lanes (55.7 on these two frames)
+    assert iou["camera"] > 0.65
     # the scored pixels exclude each frame's void band
     o = read_outlines(OUTLINES)
     scored = sum(int((~frame_masks(o, n, (120, 397))[1]).sum()) for n in ("0000000000", "0000000019"))

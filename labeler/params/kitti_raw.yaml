@@ -38,3 +38,10 @@ camera_side_negatives_lidar_below: 0.8
 # frames up) and 89.8 -> 90.7 lanes only; on the synthetic winter families it trades level
 # shoulders for the rest, so Lite0 stays the default (docs/camera-tuning.md "A deeper backbone").
 features: efficientnet-lite1
+# The camera taught by the trajectory alone (the C row, no lidar teacher) takes its side
+# negatives beyond 8 trajectory widths, not 3: at the 1.6 m track 3 widths end 4.8 m beside the
+# path, on the oncoming and parking lanes of a street 12-15 m kerb to kerb; 8 widths (about
+# 13 m) lie beyond the far kerb.  On the drive's hand-drawn outlines C 58.0 -> 75.3 kerb to kerb
+# (frames 0, 6, 12, 19: 57.5 -> 75.4; the check frames 3, 15: 59.1 -> 75.1); no other row moves
+# (docs/camera-tuning.md "The camera alone on a city street").
+camera_side_negatives_alone: 8.0
