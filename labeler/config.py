@@ -165,7 +165,7 @@ class LabelerConfig:
     camera_positive_filter: str = "appearance"
     camera_filter_margin: float = -0.5
     camera_side_negatives: float = 3.0
-    camera_side_negatives_alone: float = 3.0  # k for the camera taught by no lidar cue
+    camera_side_negatives_alone: float = 3.0  # k for the camera taught by no lidar cue (KITTI params: 8)
     # Side negatives only where the lidar's patch label is below this (or unknown); None: every
     # side patch.  The side rule is a prior for where the lidar has no say; where a lidar label
     # with the gradient cue is sure of road far beside the trajectory (a wide street's parking
