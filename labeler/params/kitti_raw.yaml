@@ -40,8 +40,8 @@ camera_side_negatives_lidar_below: 0.8
 features: efficientnet-lite1
 # The camera taught by the trajectory alone (the C row, no lidar teacher) takes its side
 # negatives beyond 8 trajectory widths, not 3: at the 1.6 m track 3 widths end 4.8 m beside the
-# path, on the oncoming and parking lanes of a street 12-15 m kerb to kerb; 8 widths (about
-# 13 m) lie beyond the far kerb.  On the drive's hand-drawn outlines C 58.0 -> 75.3 kerb to kerb
+# path, on the oncoming lane and the parking lane (5-8 m left, above); 8 widths (12.8 m) lie
+# beyond the far kerb.  On the drive's hand-drawn outlines C 58.0 -> 75.3 kerb to kerb
 # (frames 0, 6, 12, 19: 57.5 -> 75.4; the check frames 3, 15: 59.1 -> 75.1); no other row moves
 # (docs/camera-tuning.md "The camera alone on a city street").
 camera_side_negatives_alone: 8.0
