@@ -173,7 +173,7 @@ def main(argv=None) -> int:
     hist_ms, hist_stage = whole_label(cfg.replace(width_continuity=True, width_history=65.0))
     # the camera's memory (off by default): three frames' samples more in the ridge fit
     memory_ms, memory_stage = whole_label(cfg.replace(camera_memory=3, camera_memory_weight=0.5))
-    # and its gate: the earlier positives most of whose 5 nearest samples of this frame are road
+    # and its gate: the earlier lidar-given positives most of whose 5 nearest samples of this frame are road
     gate_ms, gate_stage = whole_label(cfg.replace(camera_memory=3, camera_memory_weight=0.5,
                                                   camera_memory_gate=5))
     rule_ms = width_rule_cost(frames, cfg, max(5, args.repeat))

@@ -229,7 +229,8 @@ class LabelerConfig:
     # With the memory: the earlier frames' positives only where most of their
     # camera_memory_gate (k) nearest samples of this frame (in feature space) are road; null =
     # all kept.  An earlier frame's lidar road that looks like what this frame calls background
-    # (a level shoulder the lidar called road there) is not learnt again.
+    # (a level shoulder the lidar called road there) is not learnt again; the earlier frames'
+    # trajectory patches are road by definition and kept without a vote.
     camera_memory_gate: int | None = None
     # --- 12. fusion --------------------------------------------------------------------------
     # "mean" (paper) | "confidence" (the lidar weighs |2 l - 1| against the camera's 0.5) |

@@ -700,6 +700,31 @@ def test_memory_gate_forgets_the_earlier_road_this_frame_calls_background():
     # a frame before that agrees with this one keeps all its samples: the plain memory
     same = agreeing_samples(now, now, 5)
     np.testing.assert_array_equal(same[1], now[1])
+    # positives marked sure (the trajectory's own) stay without a vote, the rest are voted on
+    sure = np.zeros(150, bool)
+    sure[40:55] = True  # half the shoulder
+    kept_sure = agreeing_samples((*before, sure), now, 5)
+    np.testing.assert_array_equal(kept_sure[1], np.arange(135) < 75)
+    np.testing.assert_array_equal(kept_sure[0][40:55], before[0][40:55])
+    np.testing.assert_array_equal(kept_sure[0][55:75], before[0][70:90])
+    np.testing.assert_allclose(fit_samples(now, earlier=[(*before, sure)], decay=0.5, gate=5),
+                               fit_samples(now, earlier=[kept_sure], decay=0.5), rtol=1e-6, atol=1e-7)
+    # patch_samples marks them in its order (positives first) and refuses a mark off the positives
+    f = rng.normal(size=(4, 5, 3)).astype(np.float32)
+    p = np.zeros((4, 5), bool)
+    p[2:, 1:4] = True
+    q = np.zeros((4, 5), bool)
+    q[0] = True
+    t = np.zeros((4, 5), bool)
+    t[3, 2] = True
+    X3, y3, s3 = patch_samples(f, p, q, sure=t)
+    np.testing.assert_array_equal(s3, np.arange(11) == 4)
+    np.testing.assert_array_equal(X3[s3][0], f[3, 2])
+    assert len(patch_samples(f, p, q)) == 2
+    with pytest.raises(CameraLabelError, match="sure: marks patches that are not positives"):
+        patch_samples(f, p, q, sure=q)
+    with pytest.raises(CameraLabelError, match=r"sure: shape \(2, 2\)"):
+        patch_samples(f, p, q, sure=np.ones((2, 2), bool))
     # through the labeler: the config reaches the fit (this frame's and the gated frame before's
     # samples), and is refused out of range by name
     traj = np.zeros((40, 60), bool)
@@ -713,10 +738,14 @@ def test_memory_gate_forgets_the_earlier_road_this_frame_calls_background():
     got = []
     for k, f in enumerate((_snow_scene(seed=0)[0], _snow_scene(seed=1)[0])):
         lid = lidar if k == 0 else np.where(np.repeat(np.repeat(road, 2, 0), 2, 1), 1.0, 0.0).astype(np.float32)
-        pos, neg = cams[0]._samples(trajectory_patches(traj, f.shape[:2]), f.shape[:2], lid, f)
-        got.insert(0, patch_samples(f, pos, neg))
+        tp = trajectory_patches(traj, f.shape[:2])
+        pos, neg = cams[0]._samples(tp, f.shape[:2], lid, f)
+        got.insert(0, patch_samples(f, pos, neg, sure=tp & pos))
         for cam in cams:
             cam.label_from_features(f, traj, lidar=lid)
+        # the memory holds the trajectory's positives as sure
+        np.testing.assert_array_equal(cams[1].earlier[0][2], got[0][2])
+        assert 0 < got[0][2].sum() == (tp & pos).sum() < got[0][1].sum()
     np.testing.assert_allclose(cams[1].model, fit_samples(got[0], cfg.camera_ridge, got[1:], 0.5, 5),
                                rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(cams[0].model, fit_samples(got[0], cfg.camera_ridge, got[1:], 0.5),

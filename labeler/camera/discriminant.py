@@ -307,9 +307,13 @@ def discriminant_label(score: np.ndarray, slope: float = SCORE_SLOPE) -> np.ndar
     return (1.0 / (1.0 + np.exp(-z))).astype(np.float32)
 
 
-def patch_samples(features: np.ndarray, positive: np.ndarray,
-                  negative: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(X (N, D), y (N,) bool): the features of the positive, then the negative patches."""
+def patch_samples(features: np.ndarray, positive: np.ndarray, negative: np.ndarray,
+                  sure: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+    """(X (N, D), y (N,) bool): the features of the positive, then the negative patches.
+
+    ``sure`` ((h, w) bool, inside ``positive``): (X, y, s), s (N,) bool marking those
+    positives; the memory's gate keeps them without a vote (:func:`agreeing_samples`: the
+    trajectory's own patches, road by the method's definition)."""
     f = np.asarray(features, np.float32)
     pos, neg = np.asarray(positive, bool), np.asarray(negative, bool)
     if f.ndim != 3 or pos.shape != f.shape[:2] or neg.shape != f.shape[:2]:
@@ -318,7 +322,14 @@ def patch_samples(features: np.ndarray, positive: np.ndarray,
         )
     X = np.concatenate([f[pos], f[neg]])
     y = np.concatenate([np.ones(int(pos.sum()), bool), np.zeros(int(neg.sum()), bool)])
-    return X, y
+    if sure is None:
+        return X, y
+    sure = np.asarray(sure, bool)
+    if sure.shape != pos.shape:
+        raise CameraLabelError(f"sure: shape {sure.shape} differs from the patch grid {pos.shape}")
+    if (sure & ~pos).any():
+        raise CameraLabelError("sure: marks patches that are not positives")
+    return X, y, np.concatenate([sure[pos], np.zeros(int(neg.sum()), bool)])
 
 
 def fit_discriminant(features: np.ndarray, positive: np.ndarray, negative: np.ndarray,
@@ -332,7 +343,7 @@ def neighbour_vote(X: np.ndarray, samples: tuple[np.ndarray, np.ndarray], k: int
                    chunk: int = 2048) -> np.ndarray:
     """(N,) float32: the fraction of road among the ``k`` samples ((X, y) of
     :func:`patch_samples`) nearest to each row of ``X`` (N, D), by Euclidean distance."""
-    Xs, ys = samples
+    Xs, ys = samples[0], samples[1]
     Xs = np.asarray(Xs, np.float32)
     ys = np.asarray(ys, bool)
     X = np.asarray(X, np.float32)
@@ -357,33 +368,36 @@ def neighbour_vote(X: np.ndarray, samples: tuple[np.ndarray, np.ndarray], k: int
     return vote
 
 
-def agreeing_samples(earlier: tuple[np.ndarray, np.ndarray], samples: tuple[np.ndarray, np.ndarray],
+def agreeing_samples(earlier: tuple[np.ndarray, ...], samples: tuple[np.ndarray, ...],
                      k: int = 5) -> tuple[np.ndarray, np.ndarray]:
-    """``earlier`` ((X, y) of :func:`patch_samples`) without the positives most of whose ``k``
-    nearest ``samples`` (this frame's) are negatives (``camera_memory_gate``: an earlier
-    frame's road that looks like what this frame calls background); the negatives all kept."""
-    X, y = earlier
-    y = np.asarray(y, bool)
+    """``earlier`` ((X, y) or (X, y, sure) of :func:`patch_samples`) without the positives most
+    of whose ``k`` nearest ``samples`` (this frame's) are negatives (``camera_memory_gate``: an
+    earlier frame's road that looks like what this frame calls background); the negatives and
+    the ``sure`` positives (the trajectory's) all kept, without a vote."""
+    X, y = earlier[0], np.asarray(earlier[1], bool)
     keep = ~y
-    if y.any():
-        keep[y] = neighbour_vote(X[y], samples, k) >= 0.5
+    ask = y if len(earlier) < 3 else y & ~np.asarray(earlier[2], bool)
+    keep[y & ~ask] = True
+    if ask.any():
+        keep[ask] = neighbour_vote(X[ask], samples, k) >= 0.5
     return X[keep], y[keep]
 
 
-def fit_samples(samples: tuple[np.ndarray, np.ndarray], ridge: float = 1e-2,
-                earlier: Sequence[tuple[np.ndarray, np.ndarray]] = (), decay: float = 1.0,
+def fit_samples(samples: tuple[np.ndarray, ...], ridge: float = 1e-2,
+                earlier: Sequence[tuple[np.ndarray, ...]] = (), decay: float = 1.0,
                 gate: int | None = None) -> np.ndarray:
-    """The model from this frame's ``samples`` and the ``earlier`` frames' ((X, y) of
-    :func:`patch_samples`, the latest first), the k-th weighted ``decay ** k``
+    """The model from this frame's ``samples`` and the ``earlier`` frames' ((X, y) or (X, y,
+    sure) of :func:`patch_samples`, the latest first), the k-th weighted ``decay ** k``
     (``camera_memory``).  ``gate`` (k): the earlier frames' positives only where most of
-    their k nearest samples of this frame are road (:func:`agreeing_samples`)."""
-    X, y = samples
+    their k nearest samples of this frame are road, the sure ones all
+    (:func:`agreeing_samples`)."""
+    X, y = samples[0], samples[1]
     if not earlier:
         return fit_ridge(X, y, ridge)
     if gate is not None:
         earlier = [agreeing_samples(s, samples, gate) for s in earlier]
     Xs, ys, ws = [X], [y], [np.ones(len(y))]
-    for k, (Xk, yk) in enumerate(earlier, start=1):
+    for k, (Xk, yk, *_) in enumerate(earlier, start=1):
         Xs.append(Xk)
         ys.append(yk)
         ws.append(np.full(len(yk), float(decay) ** k))

@@ -406,7 +406,8 @@ class CameraLabeler:
         n = int(pos.sum())
         check = lidar is not None and self.config.camera_trajectory_check
         if n >= max(need, 1) and int(neg.sum()) >= max(need, 1):
-            now = patch_samples(f, pos, neg)
+            # the trajectory's own positives are sure: the memory's gate votes on the lidar's only
+            now = patch_samples(f, pos, neg, sure=traj & pos)
             self.model = fit_samples(now, self.config.camera_ridge, tuple(self.earlier),
                                      self.config.camera_memory_weight, self.config.camera_memory_gate)
             if self.earlier.maxlen:
