@@ -375,9 +375,8 @@ def agreeing_samples(earlier: tuple[np.ndarray, ...], samples: tuple[np.ndarray,
     earlier frame's road that looks like what this frame calls background); the negatives and
     the ``sure`` positives (the trajectory's) all kept, without a vote."""
     X, y = earlier[0], np.asarray(earlier[1], bool)
-    keep = ~y
-    ask = y if len(earlier) < 3 else y & ~np.asarray(earlier[2], bool)
-    keep[y & ~ask] = True
+    ask = y if len(earlier) < 3 else y & ~np.asarray(earlier[2], bool)  # the positives voted on
+    keep = ~ask
     if ask.any():
         keep[ask] = neighbour_vote(X[ask], samples, k) >= 0.5
     return X[keep], y[keep]
